@@ -110,6 +110,8 @@ def paper_cmd(
                                              "loop_real_turn (sim_*/real_*: virtual calibration points as in "
                                              "the paper; loop_*: real loops)")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
+    workers: Annotated[int, typer.Option("--workers", help="processes (spawn pool) running the row groups in "
+                                         "parallel; 1: in this process")] = 2,
 ) -> None:
     """Reproduce the paper's experiments (Tables 3-5) on the simulator: published / paper's method / ours."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -120,6 +122,8 @@ def paper_cmd(
         raise CliError(f"--trials-scale {trials_scale}: must be in (0, 10]")
     if seed < 0:
         raise CliError(f"--seed {seed}: must be >= 0")
+    if not 1 <= workers <= 16:
+        raise CliError(f"--workers {workers}: must be between 1 and 16")
     from road_db import default_db_path
     from road_db.formats.json import load_road_db
     from road_db.index import RoadIndex
@@ -136,21 +140,23 @@ def paper_cmd(
     plan = pt.plan_experiments(index, seed=seed, trials_scale=trials_scale, keys=keys)
     console = Console(stderr=True)
     t0 = time.perf_counter()
-    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} runs"),
-                  TimeElapsedColumn(), console=console, disable=quiet, transient=False) as progress:
-        task = progress.add_task("paper trials", total=pt.count_runs(plan, plot_dir is not None))
+    with Progress(TextColumn("{task.description}"), BarColumn(),
+                  TextColumn("{task.completed}/{task.total} worlds + runs"), TimeElapsedColumn(), console=console,
+                  disable=quiet, transient=False) as progress:
+        task = progress.add_task("paper trials", total=pt.count_runs(plan) + pt.count_worlds(plan))
 
         def tick(label: str) -> None:
             progress.update(task, advance=1, description=f"{label:<40s}")
 
         report = pt.run_experiments(index, plan, trials_scale=trials_scale, progress=tick,
-                                    keep_plot_runs=plot_dir is not None)
+                                    keep_plot_runs=plot_dir is not None, workers=workers)
     wall_s = time.perf_counter() - t0
     out = _stdout_console()
     out.print(_paper_table(report))
     out.print(_goal_table(report))
     only_arg = "" if keys is None else f" --only {','.join(keys)}"
-    out.print(f"{report.total_runs} simulated runs in {wall_s:.1f} s; reproduce with: "
+    out.print(f"{report.total_runs} closed-loop OBU runs over {report.worlds} simulated worlds in {wall_s:.1f} s "
+              f"({workers} worker{'s' if workers > 1 else ''}); reproduce with: "
               f"cvis eval paper --seed {seed} --trials-scale {trials_scale:g}{only_arg}")
     if json_path is not None:
         data = pt.report_to_dict(report)

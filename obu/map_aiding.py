@@ -28,6 +28,16 @@ Assumptions (stated, each a :class:`MapAidConfig` value)
   if independent would make the filter 8 times overconfident.) No update is made unless the vehicle moved at
   least ``min_distance_m`` since the last one and drives faster than ``min_speed_mps`` (at a standstill the
   weaving does not change: repeated measurements would be the same sample).
+* **Or the offset as a filter state** (``lane_model="gauss_markov"``): the driver's offset in the lane is the
+  reckoner's Gauss-Markov state (:meth:`obu.reckoning.ekf.Reckoner.update_lane_keeping`: stationary sigma
+  ``hypot(lane_keeping_sigma_m, map_sigma_m)``, correlation time ``weaving_corr_s``, white part
+  ``lane_white_sigma_m``), restarted whenever the previous check did not apply a measurement (a manoeuvre, a
+  suspension, off the lanes, a rejection, a loop fix). The exact treatment of correlated measurement noise rather
+  than its white approximation; measured on the paper's lane-change and turning rows (``cvis eval paper``, seeds
+  0-2) it is no better than the inflation (lane-change MAE y 0.117 / 0.116 m against 0.102 / 0.108 m with perfect
+  / realistic sensors): what limits both is the driver's wander itself (the aiding cannot tell where in the lane
+  the car is better than the SDLP, and the reckoner's own noise model, made for real roads, trusts the map over
+  its 100 m drift). So the inflation stays the default.
 * **Map accuracy**: the lane centre lines are known to ``map_sigma_m`` (0.1 m, relative accuracy of a surveyed
   lane-level map) and their headings to ``map_heading_sigma_rad``; added to each measurement's variance (not
   inflated: a survey error is even more correlated, but 0.1 m is well below the weaving).
@@ -61,6 +71,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -79,6 +90,10 @@ class MapAidConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     enabled: bool = True
+    lane_model: Literal["gauss_markov", "inflated"] = Field(
+        default="inflated", description="the driver's offset in the lane: inflated white noise, or a filter state")
+    lane_white_sigma_m: float = Field(default=0.05, gt=0.0, le=1.0,
+                                      description="gauss_markov: white part of each lateral measurement")
     check_period_s: float = Field(default=0.1, gt=0.0, le=10.0, description="manoeuvre checks this often")
     update_period_s: float = Field(default=0.5, gt=0.0, le=60.0, description="pseudo-measurements this often")
     min_distance_m: float = Field(default=2.0, ge=0.0, description="and at least this far apart")
@@ -149,6 +164,7 @@ class MapAider:
         self._steady_ns = round(cfg.steady_s * 1e9)
         self._recent_dh: deque[tuple[int, float]] = deque()
         self._max_manoeuvre_ns = round(cfg.max_manoeuvre_s * 1e9)
+        self._lane_kept = False  # gauss_markov: the last check applied a measurement (the offset state is current)
         self.counters: dict[str, int] = dict.fromkeys(
             ("aid_checks", "aid_applied", "aid_rejected", "aid_manoeuvres", "aid_unavailable", "aid_drift_resumes",
              "aid_lane_changes"), 0)
@@ -162,6 +178,7 @@ class MapAider:
         self._suspended_until_ns = -1
         self._manoeuvre_start_ns = -1
         self._recent_dh.clear()
+        self._lane_kept = False
 
     @property
     def suspended(self) -> bool:
@@ -211,6 +228,7 @@ class MapAider:
             self._last_lane = None
             self._dh_ref = None
             self._recent_dh.clear()
+            self._lane_kept = False
             return AidOutcome(t, "unavailable")
         line = self.index.polyline(m.section_id)
         s_body = min(max(m.s_m - 0.5 * self._lever, 0.0), line.length_m)
@@ -256,14 +274,17 @@ class MapAider:
         if manoeuvre:
             self.counters["aid_manoeuvres"] += 1
             self._suspended_until_ns = t + self._settle_ns
+            self._lane_kept = False
             return AidOutcome(t, "manoeuvre", -off, dh)
         if t < self._suspended_until_ns:
+            self._lane_kept = False
             return AidOutcome(t, "suspended", -off, dh)
         self._manoeuvre_start_ns = -1  # settled: the episode is over
         self._dh_ref += (dh - self._dh_ref) * min(1.0, dt_check_s / cfg.heading_ref_s)
         probability = dict(m.lane_probabilities).get(m.lane_id, 0.0)
         if m.sigma_across_m > cfg.max_sigma_across_m or probability < cfg.min_lane_probability:
             self.counters["aid_unavailable"] += 1
+            self._lane_kept = False
             return AidOutcome(t, "unavailable", -off, dh)
         last = self._last_update_ns
         if last is not None and (t - last < self._update_ns or st.distance_m - self._last_update_dist_m
@@ -277,10 +298,18 @@ class MapAider:
         bx, by = st.front_bumper_xy(self.geometry)
         # the lane centre point nearest the bumper: back across the road by the lateral offset
         cx, cy = bx + off * math.sin(road_h), by - off * math.cos(road_h)
-        res = reckoner.update_pose(t, cx, cy, road_h, sigma_across_m=sig_lat,
-                                   heading_rad=body_h if cfg.use_heading else None,
-                                   sigma_heading_rad=sig_head if cfg.use_heading else None,
-                                   gate_mahalanobis=cfg.gate_mahalanobis)
+        if cfg.lane_model == "gauss_markov" and not cfg.use_heading:
+            # the driver's offset in the lane is the filter's Gauss-Markov state: lane keeping + map error as its
+            # stationary sigma, correlation weaving_corr_s; started afresh unless the last check applied one
+            res = reckoner.update_lane_keeping(
+                t, cx, cy, road_h, sigma_m=cfg.lane_white_sigma_m,
+                offset_sigma_m=math.hypot(cfg.lane_keeping_sigma_m, cfg.map_sigma_m),
+                offset_corr_s=cfg.weaving_corr_s, restart=not self._lane_kept, gate_mahalanobis=cfg.gate_mahalanobis)
+        else:
+            res = reckoner.update_pose(t, cx, cy, road_h, sigma_across_m=sig_lat,
+                                       heading_rad=body_h if cfg.use_heading else None,
+                                       sigma_heading_rad=sig_head if cfg.use_heading else None,
+                                       gate_mahalanobis=cfg.gate_mahalanobis)
         if not res.applied:
             # the reckoning contradicts a lane-keeping driver: a manoeuvre the checks missed, or a covariance too
             # small for the real error (e.g. a loop passed while still turning, against the fix's parallel-heading
@@ -289,8 +318,10 @@ class MapAider:
             self.counters["aid_rejected"] += 1
             self._suspended_until_ns = t + self._settle_ns
             reckoner.add_pose_noise(sigma_xy_m=cfg.reject_inflation_m, sigma_heading_rad=cfg.reject_inflation_rad)
+            self._lane_kept = False
             return AidOutcome(t, "rejected", res.innovation_across_m, res.innovation_heading_rad)
         self.counters["aid_applied"] += 1
+        self._lane_kept = True
         self._last_update_ns = t
         self._last_update_dist_m = st.distance_m
         return AidOutcome(t, "applied", res.innovation_across_m, res.innovation_heading_rad)

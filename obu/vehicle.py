@@ -39,6 +39,13 @@ class VehicleGeometry(BaseModel):
         default=None, gt=0.0, le=0.05, description="1-sigma of understeer_gradient_s2pm (required with it)"
     )
 
+    rear_slip_gradient_s2pm: float | None = Field(
+        default=None, ge=0.0, le=0.05,
+        description="K_r: rear-axle side slip angle per lateral acceleration, s^2/m (rad per m/s^2), of the steady-"
+        "state single-track model: the rear axle's share of the mass over its cornering stiffness, m_r / C_r; the "
+        "reckoner's chord direction is heading - K_r a_y; None: no slip modelled",
+    )
+
     @model_validator(mode="after")
     def _check_table(self) -> VehicleGeometry:
         angles = [a for a, _ in self.steering_ratio_table]

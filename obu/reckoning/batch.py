@@ -103,7 +103,8 @@ def integrate(
     start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
     yaw_source: YawSource = YawSource.STEERING,
 ) -> BatchTrajectory:
-    """Integrate from the pose at ``arrays.t_ns[0]`` through every later sample (parameters held constant).
+    """Integrate from the pose at ``arrays.t_ns[0]`` through every later sample (parameters held constant; the
+    rear-axle side slip from ``geometry.rear_slip_gradient_s2pm``, as the online reckoner without a config override).
 
     ``yaw_source`` as in ``ReckonerConfig``: STEERING or GYRO (FUSED blends with state-dependent weights and is
     online only). Samples without a gyro value in GYRO mode are not supported here (NaN propagates).
@@ -126,6 +127,9 @@ def integrate(
     x0, y0, h0 = start_pose
     h_after = h0 + np.cumsum(dth)
     h_mid = h_after - 0.5 * dth
+    kr = geometry.rear_slip_gradient_s2pm
+    if kr:  # rear-axle side slip, as online: the chord K_r * a_y to the outside of the heading
+        h_mid = h_mid - kr * vt * dth / np.where(dt > 0.0, dt, 1.0)
     chord = ds * chord_factor_array(dth)
     x = np.concatenate(([x0], x0 + np.cumsum(chord * np.cos(h_mid))))
     y = np.concatenate(([y0], y0 + np.cumsum(chord * np.sin(h_mid))))

@@ -1,7 +1,10 @@
 """Closed-form covariance propagation over a block of samples, and the loop-fix measurement model.
 
-Error state (7): ``[x_m, y_m, heading_rad, speed_scale, steering_offset_rad, understeer_s2pm, yaw_bias_rps]``
-(indices ``IX .. IBG``), local frame, reference point the rear-axle centre.
+Error state (8): ``[x_m, y_m, heading_rad, speed_scale, steering_offset_rad, understeer_s2pm, yaw_bias_rps,
+lane_offset_m]`` (indices ``IX .. IBG, IW``), local frame, reference point the rear-axle centre. ``lane_offset_m``
+is the driver's lateral offset of the front bumper from the lane centre (left +), a first-order Gauss-Markov
+process used only by lane-keeping measurements (:meth:`obu.reckoning.ekf.Reckoner.update_lane_keeping`): over a
+block of ``T`` seconds it decays by ``exp(-T / tau)`` and gains the variance ``sigma^2 (1 - exp(-2 T / tau))``.
 
 The mean is integrated per sample in plain floats (see :mod:`obu.reckoning.ekf`); the covariance is propagated once
 per block of N samples (``ReckonerConfig.cov_block_samples``) with the block's accumulated motion, treating the
@@ -20,8 +23,9 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-IX, IY, IH, IS, IB, IK, IBG = range(7)
-N_STATE = 7
+IX, IY, IH, IS, IB, IK, IBG, IW = range(8)
+N_STATE = 8
+PARAMS = slice(IS, IBG + 1)  # the learned calibration parameters
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -42,9 +46,13 @@ def propagate_block(
     var_heading_rad2: float,
     dist_m: float,
     q_params: tuple[float, float, float, float],
+    lane_decay: float = 1.0,
+    lane_q: float = 0.0,
 ) -> FloatArray:
-    """Return F P F' + Q for one block (see the module docstring); ``q_params`` are the parameter variances added."""
+    """Return F P F' + Q for one block (see the module docstring); ``q_params`` are the parameter variances added,
+    ``lane_decay`` / ``lane_q`` the lane offset's Gauss-Markov decay factor and added variance over the block."""
     f = np.eye(N_STATE)
+    f[IW, IW] = lane_decay
     px, py = -dy_m, dx_m  # perp(d): derivative of the end position w.r.t. the start heading
     f[IX, IH] = px
     f[IY, IH] = py
@@ -81,6 +89,7 @@ def propagate_block(
     out[IB, IB] += q_params[1]
     out[IK, IK] += q_params[2]
     out[IBG, IBG] += q_params[3]
+    out[IW, IW] += lane_q
     return out
 
 

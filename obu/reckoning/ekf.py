@@ -9,24 +9,34 @@ Model (local frame x east, y north; heading ccw from east; reference point the r
   ``ReckonerConfig.yaw_source``, the gyro yaw rate minus its learned bias ``bg``, or (fused) a blend of both
   increments with the minimum-variance weight given the current parameter covariance, where each block's mean
   gyro minus steering-derived yaw rate is a measurement of ``bg`` (and of ``b``, ``K``, ``s``: with the speed
-  varying, bg and v b / L separate), its noise correlated with the blend's heading noise (accounted for);
+  varying, bg and v b / L separate), its noise correlated with the blend's heading noise (accounted for)
+  (:mod:`obu.reckoning.fused`);
 - per sample the inputs are the midpoint of the previous and current sample (trapezoidal rule: the signals are
   taken as piecewise linear between samples), the curvature is constant over the interval and the displacement is
-  the exact chord of the arc (series for small angles). No rear-axle side slip (residual slip is process noise).
-- covariance: 7 states [x, y, heading, s, b, K, bg]; propagated in closed form once per block of N samples from the
-  accumulated motion (:mod:`obu.reckoning.covariance`), noise model and priors in :class:`ReckonerConfig`.
+  the exact chord of the arc (series for small angles);
+- rear-axle side slip: in a turn the rear tyres carry the lateral force of the rear axle's share of the mass, at a
+  slip angle; the rear-axle centre then moves ``K_r a_y`` rad to the outside of the heading (steady-state linear
+  single-track model: ``K_r = m_rear / C_rear``, s^2/m, ``a_y = v * yaw rate``), so the chord is taken along
+  ``heading - K_r v^2 kappa``. ``K_r`` is the vehicle's figure (``VehicleGeometry.rear_slip_gradient_s2pm``; 0 when
+  the profile gives none: no slip) or ``ReckonerConfig.rear_slip_gradient_s2pm``. Left out, a 90 degree turn at
+  3 m/s^2 ends ~0.3 m off, which the next loop would blame on the speed scale. Residual slip is process noise.
+- covariance: 8 states [x, y, heading, s, b, K, bg, lane offset]; propagated in closed form once per block of N
+  samples from the accumulated motion (:mod:`obu.reckoning.covariance`), noise model and priors in
+  :class:`ReckonerConfig`. The lane offset (the driver's position in the lane) only matters to lane-keeping
+  measurements (:mod:`obu.reckoning.pose_updates`).
 
 Loop fixes (:class:`LoopFix`): the front bumper centre was on the loop edge at ``fix.t_ns`` (the actuation time,
 usually in the past when the message arrives). The filter restores the last checkpoint (taken at every block end)
 at or before ``t_ns``, re-integrates the stored samples up to ``t_ns`` (the last interval split by linear
 interpolation of the inputs), applies the measurement [along, across, heading] of the front bumper in road
-coordinates with the fix's sigmas, and replays the samples after ``t_ns``. The heading part is a
-pseudo-measurement: we assume the vehicle is near-parallel to the lane at a loop (sigma_heading_rad says how
-near). The speed scale, steering offset and understeer gradient are learned through their correlation with the
-pose built up between loops (e.g. the along-track innovation at the next loop measures the scale over the known
-inter-loop distance). Assumptions: the fixes arrive in time order (a fix older than the last applied one, or
-older than the history, is rejected, not re-ordered); the first fix initialises the pose (position and heading
-from the loop, with the fix's sigmas; the odometry frame before it is arbitrary: the start pose, default zero).
+coordinates with the fix's sigmas, and replays the samples after ``t_ns`` (:mod:`obu.reckoning.history`). The
+heading part is a pseudo-measurement: we assume the vehicle is near-parallel to the lane at a loop
+(sigma_heading_rad says how near). The speed scale, steering offset and understeer gradient are learned through
+their correlation with the pose built up between loops (e.g. the along-track innovation at the next loop measures
+the scale over the known inter-loop distance). Assumptions: the fixes arrive in time order (a fix older than the
+last applied one, or older than the history, is rejected, not re-ordered); the first fix initialises the pose
+(position and heading from the loop, with the fix's sigmas; the odometry frame before it is arbitrary: the start
+pose, default zero). Pose measurements between loops (a start pose, map aiding): :mod:`obu.reckoning.pose_updates`.
 
 The history is bounded: ``history_s`` seconds and at most ``history_max_samples`` samples. No I/O, no clock.
 """
@@ -35,13 +45,14 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from obu.reckoning import covariance as cv
+from obu.reckoning.fused import FusedMixin
+from obu.reckoning.history import I_PV, HistItem, HistoryMixin, Snapshot
 from obu.reckoning.kinematics import SteeringMap, rear_axle_speed_mps
+from obu.reckoning.pose_updates import PoseMeasurement, PoseMixin
 from obu.reckoning.types import (
     FixResult,
     FixStatus,
@@ -55,34 +66,13 @@ from obu.reckoning.types import (
 from obu.sample import FLAG_GAP, MotionSample
 from obu.vehicle import VehicleGeometry
 
+__all__ = ["Reckoner"]
+
 _MODE_STEERING, _MODE_FUSED, _MODE_GYRO = 0, 1, 2
 _MODES = {YawSource.STEERING: _MODE_STEERING, YawSource.FUSED: _MODE_FUSED, YawSource.GYRO: _MODE_GYRO}
 
-# Filter attributes saved by a snapshot (pose, parameters, last inputs, block accumulators).
-_SNAP_FIELDS = (
-    "_t_ns", "_x", "_y", "_h", "_s", "_b", "_k", "_bg", "_dist", "_pv", "_pd", "_pg", "_speed", "_yaw_rate",
-    "_initialised", "_n", "_bds", "_bdt", "_bdt2", "_bdeff", "_bteff", "_bx0", "_by0", "_bh0", "_as", "_ab",
-    "_ak", "_abg", "_bvh", "_bqs", "_bqg", "_w", "_gsum", "_ysum", "_ys", "_yb", "_yk", "_bdtg", "_last_fix_t_ns",
-    "_have_inputs",
-)  # fmt: skip
 
-
-@dataclass(frozen=True, slots=True)
-class _PoseMeasurement:
-    """A generic pose measurement kept for replay: rows are (component, sigma), component 0 along ``direction``,
-    1 across it, 2 heading; ``lever_m`` from the rear-axle centre to the measured point along the heading."""
-
-    t_ns: int
-    x_m: float
-    y_m: float
-    direction_rad: float
-    heading_rad: float
-    rows: tuple[tuple[int, float], ...]
-    lever_m: float
-    gate_mahalanobis: float | None
-
-
-class Reckoner:
+class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
     """The default reckoning method (see the module docstring). Feed samples in time order with :meth:`step`."""
 
     def __init__(
@@ -112,6 +102,8 @@ class Reckoner:
         # white-noise equivalents (PSD at 0) of exponentially correlated errors: 2 sigma^2 * correlation length
         self._qh_steer = 2.0 * cfg.curvature_noise_pm**2 * cfg.curvature_corr_m  # rad^2 per metre
         self._qh_gyro = 2.0 * cfg.gyro_noise_rps**2 * cfg.gyro_corr_s  # rad^2 per second
+        kr = cfg.rear_slip_gradient_s2pm
+        self._kr = kr if kr is not None else (geometry.rear_slip_gradient_s2pm or 0.0)
         self._max_dt_ns = int(cfg.max_dt_s * 1e9)
         self._hist_ns = int(cfg.history_s * 1e9)
         self._block_n = cfg.cov_block_samples
@@ -136,6 +128,8 @@ class Reckoner:
         self._initialised = False
         self._last_fix_t_ns = -1
         self._w = 1.0  # fused mode: steering weight, from the first block on the minimum-variance one
+        self._wl = 0.0  # lane offset (Gauss-Markov state), its stationary sigma and correlation time (0: unused)
+        self._wl_sigma = self._wl_tau = 0.0
         self._p = np.zeros((cv.N_STATE, cv.N_STATE))
         self._p[cv.IX, cv.IX] = self._p[cv.IY, cv.IY] = cfg.start_sigma_xy_m**2
         self._p[cv.IH, cv.IH] = cfg.start_sigma_heading_rad**2
@@ -144,10 +138,10 @@ class Reckoner:
         self._p[cv.IK, cv.IK] = (prm.sigma_understeer_gradient_s2pm or k_sigma) ** 2
         self._p[cv.IBG, cv.IBG] = (prm.sigma_yaw_rate_bias_rps or cfg.prior_sigma_yaw_rate_bias_rps) ** 2
         self._reset_block()
-        self._hist: deque[tuple[int, float, float, float | None, int]] = deque()
+        self._hist: deque[HistItem] = deque()
         self._hist_max = cfg.history_max_samples
-        self._ckpts: deque[tuple[tuple[Any, ...], np.ndarray]] = deque()
-        self._meas: deque[_PoseMeasurement] = deque()  # pose measurements in the history, re-applied on replay
+        self._ckpts: deque[Snapshot] = deque()
+        self._meas: deque[PoseMeasurement] = deque()  # pose measurements in the history, re-applied on replay
 
     # ------------------------------------------------------------------ per-sample path
     def step(self, sample: MotionSample) -> None:
@@ -240,7 +234,7 @@ class Reckoner:
             chord = ds * (1.0 - h2 / 6.0 + h2 * h2 / 120.0)
         else:
             chord = ds * math.sin(half) / half
-        hm = self._h + half
+        hm = self._h + half - self._kr * vt * dth / dt  # rear-axle side slip: K_r * a_y to the outside
         self._x += chord * math.cos(hm)
         self._y += chord * math.sin(hm)
         self._h += dth
@@ -284,11 +278,19 @@ class Reckoner:
         self._as = self._ab = self._ak = self._abg = self._bvh = self._bqs = self._bqg = 0.0
         self._gsum = self._ysum = self._ys = self._yb = self._yk = self._bdtg = 0.0
 
+    def _lane_decay(self) -> tuple[float, float]:
+        """The lane offset's Gauss-Markov decay factor and added variance over the pending block (1, 0: unused)."""
+        if self._wl_tau <= 0.0:
+            return 1.0, 0.0
+        decay = math.exp(-self._bdt / self._wl_tau)
+        return decay, self._wl_sigma**2 * (1.0 - decay * decay)
+
     def _block_cov(self) -> np.ndarray:
         """P propagated over the pending block (not committed)."""
         if self._n == 0:
             return self._p
         cfg = self.config
+        lane_decay, lane_q = self._lane_decay()
         d_eff, t_eff = self._bdeff, self._bteff
         var_h = self._bvh
         scale_eff = d_eff / abs(self._bds) if self._bds else 1.0
@@ -313,69 +315,18 @@ class Reckoner:
                 cfg.understeer_rw_per_m * d_eff,
                 cfg.yaw_rate_bias_rw_rps2ps * t_eff,
             ),
+            lane_decay=lane_decay,
+            lane_q=lane_q,
         )
 
     def _flush(self) -> None:
         if self._n:
             self._p = self._block_cov()
+            self._wl *= self._lane_decay()[0]
             if self._mode == _MODE_FUSED and self._bdtg > 0.0:
                 self._gyro_consistency_update()
             self._reset_block()
         self._checkpoint()
-
-    def _gyro_consistency_update(self) -> None:
-        """Fused mode: the block-mean gyro minus steering-derived yaw rate measures the gyro bias (and b, K, s).
-
-        Both sensors' errors are modelled as exponentially correlated; over a block of ``t`` seconds (shorter than
-        the correlation times) their white-noise equivalents give the variance (Q_gyro + Q_steer) / t^2 of the
-        mean difference, ``Q`` = accumulated heading variances. That noise is correlated with the heading noise of
-        the blended increment (weight w on the steering): cov = -((1 - w) Q_gyro - w Q_steer) / t, zero for the
-        inverse-variance weight; the update accounts for it (and for the lateral position it drives, D/2 lever).
-        """
-        t = self._bdtg
-        v = abs(self._bds) / self._bdt
-        innovation = (self._gsum - self._ysum) / t - self._bg
-        h = np.zeros(cv.N_STATE)
-        h[cv.IBG] = 1.0
-        h[cv.IB] = self._yb / t
-        h[cv.IK] = self._yk / t
-        h[cv.IS] = self._ys / t
-        qg, qs, w = self._bqg, self._bqs, self._w
-        var = (qg + qs) / (t * t)
-        m = np.zeros(cv.N_STATE)
-        m_h = -((1.0 - w) * qg - w * qs) / t
-        hm = 0.5 * (self._h + self._bh0)
-        lever = 0.5 * abs(self._bds)
-        m[cv.IH] = m_h
-        m[cv.IX] = -math.sin(hm) * lever * m_h
-        m[cv.IY] = math.cos(hm) * lever * m_h
-        dx, self._p = cv.kalman_update_correlated(self._p, h, var, innovation, m)
-        self._apply_correction(dx)
-        self._update_blend_weight(qg, qs, v)
-
-    def _update_blend_weight(self, qg: float, qs: float, v: float) -> None:
-        """Minimum-variance weight of the steering in the fused heading increment, for the next blocks.
-
-        The two increments (gyro minus bias, steering-derived) err by white parts (Q_gyro, Q_steer per block) and
-        by their parameter errors, correlated through P: sensitivities a_g (gyro: -t on the bias) and a_s (steering:
-        b, K, s). Over a horizon of n blocks (``fusion_horizon_m`` / block distance: parameter errors add up
-        coherently, n^2, white ones n) the heading error variance of the blend (1 - w) g + w s is minimised by
-        w = (Q_g - n d' P a_g) / (Q_g + Q_s + n d' P d), d = a_s - a_g, clipped to [0, 1]. An uncertain gyro bias
-        (cold start) leans on the steering; a known one on the gyro (its white noise is far smaller).
-        """
-        dist = abs(self._bds)
-        if dist <= 0.0 or v <= 0.0:
-            return
-        n = max(1.0, self.config.fusion_horizon_m / dist)
-        t = self._bdtg
-        ag = np.zeros(4)
-        ag[3] = -t  # parameter order IS, IB, IK, IBG
-        d = np.array([self._ys, self._yb, self._yk, 0.0]) - ag
-        pp = self._p[cv.IS :, cv.IS :]
-        pd = pp @ d
-        den = qg + qs + n * float(d @ pd)
-        if den > 0.0:
-            self._w = min(1.0, max(0.0, (qg - n * float(pd @ ag)) / den))
 
     def _apply_correction(self, dx: np.ndarray) -> None:
         self._x += float(dx[cv.IX])
@@ -385,82 +336,7 @@ class Reckoner:
         self._b += float(dx[cv.IB])
         self._k += float(dx[cv.IK])
         self._bg += float(dx[cv.IBG])
-
-    def _snapshot(self) -> tuple[tuple[Any, ...], np.ndarray]:
-        return (tuple(getattr(self, f) for f in _SNAP_FIELDS), self._p.copy())
-
-    def _restore(self, snap: tuple[tuple[Any, ...], np.ndarray]) -> None:
-        for f, val in zip(_SNAP_FIELDS, snap[0], strict=True):
-            setattr(self, f, val)
-        self._p = snap[1].copy()
-
-    def _checkpoint(self) -> None:
-        ck = self._ckpts
-        if ck and ck[-1][0][0] == self._t_ns:
-            ck.pop()
-        ck.append(self._snapshot())
-        horizon = self._t_ns - self._hist_ns
-        while len(ck) > 1 and ck[1][0][0] <= horizon:
-            ck.popleft()
-        oldest = ck[0][0][0]
-        hist = self._hist
-        while hist and hist[0][0] < oldest:
-            hist.popleft()
-            self._hist_pruned = True
-        while len(hist) > self._hist_max:
-            self._evicted_t_ns = hist.popleft()[0]
-        meas = self._meas
-        while meas and meas[0].t_ns < oldest:
-            meas.popleft()
-
-    def _rewind_to(self, t_ns: int) -> bool:
-        """Restore the last checkpoint at or before ``t_ns`` and replay the history up to ``t_ns``."""
-        ck = self._ckpts
-        idx = -1
-        for i in range(len(ck) - 1, -1, -1):
-            if ck[i][0][0] <= t_ns:
-                idx = i
-                break
-        if idx < 0:
-            return False
-        t_ck = ck[idx][0][0]
-        if t_ck < self._evicted_t_ns:
-            return False  # samples after the checkpoint were evicted (history_max_samples)
-        self._restore(ck[idx])
-        while len(ck) > idx + 1:
-            ck.pop()
-        nxt = None
-        for item in self._hist:
-            if item[0] <= t_ck:
-                continue
-            if item[0] <= t_ns:
-                self._advance(*item)
-            else:
-                nxt = item
-                break
-        if t_ns > self._t_ns and self._t_ns >= 0:
-            if nxt is not None:
-                a = (t_ns - self._t_ns) / (nxt[0] - self._t_ns)
-                v = self._pv + a * (nxt[1] - self._pv)
-                d = self._pd + a * (nxt[2] - self._pd)
-                g = None if nxt[3] is None else self._pg + a * (nxt[3] - self._pg)
-                self._advance(t_ns, v, d, g, 0)
-            else:
-                self._advance(t_ns, self._pv, self._pd, self._pg, 0)
-        elif self._t_ns < 0:
-            self._t_ns = t_ns
-        return True
-
-    def _replay_after(self, t_ns: int) -> None:
-        """Re-integrate the stored samples after ``t_ns``, re-applying the pose measurements made at their times."""
-        pending = [m for m in self._meas if m.t_ns > t_ns]
-        k = 0
-        for item in list(self._hist):  # the checkpoints made while replaying may prune the history
-            if item[0] > t_ns:
-                self._advance(*item)
-                while k < len(pending) and pending[k].t_ns <= item[0]:
-                    self._pose_update(pending[k])
-                    k += 1
+        self._wl += float(dx[cv.IW])
 
     # ------------------------------------------------------------------ loop fixes
     def apply_fix(self, fix: LoopFix) -> FixResult:
@@ -519,7 +395,7 @@ class Reckoner:
         gap_ns = t_ck - fix.t_ns
         if gap_ns <= 0 or gap_ns > self._max_dt_ns or self._evicted_t_ns >= 0 or self._hist_pruned:
             return None
-        speed = self._s * snap[_SNAP_FIELDS.index("_pv")]
+        speed = self._s * snap[I_PV]
         move_m = speed * gap_ns * 1e-9
         hr = fix.road_heading_rad
         sigma_along = math.hypot(fix.sigma_along_m, 0.5 * move_m, self.config.speed_noise_mps * gap_ns * 1e-9)
@@ -549,129 +425,7 @@ class Reckoner:
         p[0:3, 0:3] = j @ r @ j.T
         self._initialised = True
 
-    # ------------------------------------------------------------------ pose: start and generic measurements
-    def set_pose(self, x_m: float, y_m: float, heading_rad: float, *, sigma_along_m: float, sigma_across_m: float,
-                 sigma_heading_rad: float) -> None:
-        """Place the reckoner in the map frame: rear-axle centre ``(x_m, y_m)``, heading, with 1-sigma along and
-        across the heading and of the heading (a start pose known from elsewhere, e.g. the end of the last trip).
-
-        The pose covariance is replaced (no correlation with the learned parameters); afterwards the reckoner is
-        ``initialised``, so the first loop fix is a measurement, not a reset. Applies at the current time (before
-        the first sample: at the first sample's time)."""
-        for name, value in (("sigma_along_m", sigma_along_m), ("sigma_across_m", sigma_across_m),
-                            ("sigma_heading_rad", sigma_heading_rad)):
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"Reckoner.set_pose: {name} must be finite and > 0, got {value!r}")
-        if not all(math.isfinite(v) for v in (x_m, y_m, heading_rad)):
-            raise ValueError(f"Reckoner.set_pose: pose must be finite, got {(x_m, y_m, heading_rad)!r}")
-        self._flush()
-        self._x, self._y, self._h = x_m, y_m, heading_rad
-        c, s = math.cos(heading_rad), math.sin(heading_rad)
-        rot = np.array([[c, -s], [s, c]])
-        p = self._p
-        p[0:3, :] = 0.0
-        p[:, 0:3] = 0.0
-        p[0:2, 0:2] = rot @ np.diag([sigma_along_m**2, sigma_across_m**2]) @ rot.T
-        p[cv.IH, cv.IH] = sigma_heading_rad**2
-        self._initialised = True
-        self._reset_block()
-        self._checkpoint()
-
-    def add_pose_noise(self, *, sigma_xy_m: float = 0.0, sigma_heading_rad: float = 0.0) -> None:
-        """Widen the pose covariance now (variances added: ``sigma_xy_m^2`` to x and y, ``sigma_heading_rad^2`` to
-        the heading), e.g. when measurements keep contradicting it: an assumption behind it (a loop fix's heading)
-        did not hold."""
-        for name, value in (("sigma_xy_m", sigma_xy_m), ("sigma_heading_rad", sigma_heading_rad)):
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"Reckoner.add_pose_noise: {name} must be finite and >= 0, got {value!r}")
-        self._flush()
-        self._p[cv.IX, cv.IX] += sigma_xy_m**2
-        self._p[cv.IY, cv.IY] += sigma_xy_m**2
-        self._p[cv.IH, cv.IH] += sigma_heading_rad**2
-        self._checkpoint()
-
-    def update_pose(
-        self,
-        t_ns: int,
-        x_m: float,
-        y_m: float,
-        direction_rad: float,
-        *,
-        sigma_along_m: float | None = None,
-        sigma_across_m: float | None = None,
-        heading_rad: float | None = None,
-        sigma_heading_rad: float | None = None,
-        point: str = "front_bumper",
-        gate_mahalanobis: float | None = None,
-    ) -> FixResult:
-        """A generic pose measurement at the current time ``t_ns`` (the last sample's; anything else raises).
-
-        ``point`` (``"front_bumper"`` or ``"rear_axle"``) was measured at ``(x_m, y_m)``, and only the components
-        whose sigma is given are used: along ``direction_rad`` (``sigma_along_m``), across it (left +,
-        ``sigma_across_m``) and the heading (``heading_rad`` with ``sigma_heading_rad``). E.g. "the front bumper is
-        on a lane's centre line" is the line's point nearest to the bumper with the line's heading and only
-        ``sigma_across_m``. Gated when ``gate_mahalanobis`` is given (rejected above it; nothing changes). The
-        measurement is kept in the history and re-applied when a later loop fix rewinds past it. Returns a
-        :class:`FixResult` (innovations: measured minus predicted; status ``applied`` or ``rejected_gate``).
-        """
-        if not self._initialised:
-            raise ValueError("Reckoner.update_pose: not initialised (no loop fix or start pose yet)")
-        if t_ns != self._t_ns:
-            raise ValueError(f"Reckoner.update_pose: t_ns {t_ns} is not the current time {self._t_ns}")
-        if point not in ("front_bumper", "rear_axle"):
-            raise ValueError(f"Reckoner.update_pose: point must be 'front_bumper' or 'rear_axle', got {point!r}")
-        rows: list[tuple[int, float]] = []
-        for kind, sigma in ((0, sigma_along_m), (1, sigma_across_m), (2, sigma_heading_rad)):
-            if sigma is None:
-                continue
-            if not (math.isfinite(sigma) and sigma > 0.0):
-                raise ValueError(f"Reckoner.update_pose: sigmas must be finite and > 0, got {sigma!r}")
-            rows.append((kind, sigma))
-        if (heading_rad is None) != (sigma_heading_rad is None):
-            raise ValueError("Reckoner.update_pose: give heading_rad and sigma_heading_rad together")
-        if not rows:
-            raise ValueError("Reckoner.update_pose: no component to measure (give at least one sigma)")
-        if not all(math.isfinite(v) for v in (x_m, y_m, direction_rad, heading_rad or 0.0)):
-            raise ValueError("Reckoner.update_pose: measurement values must be finite")
-        meas = _PoseMeasurement(t_ns, x_m, y_m, direction_rad, heading_rad or 0.0, tuple(rows),
-                                self._lever if point == "front_bumper" else 0.0, gate_mahalanobis)
-        self._flush()
-        result = self._pose_update(meas)
-        if result.applied:
-            self._meas.append(meas)
-        return result
-
-    def _pose_update(self, m: _PoseMeasurement) -> FixResult:
-        """Apply one pose measurement to the committed state (the block is flushed first)."""
-        if self._n:
-            self._flush()
-        lever = m.lever_m
-        ux, uy = math.cos(m.direction_rad), math.sin(m.direction_rad)
-        px = self._x + lever * math.cos(self._h)
-        py = self._y + lever * math.sin(self._h)
-        ex, ey = m.x_m - px, m.y_m - py
-        full_nu = (ux * ex + uy * ey, -uy * ex + ux * ey, wrap_angle_rad(m.heading_rad - self._h))
-        full_h = cv.fix_jacobian(self._h, m.direction_rad, lever)
-        idx = [kind for kind, _ in m.rows]
-        h = full_h[idx, :]
-        nu = np.array([full_nu[k] for k in idx])
-        r = np.diag([sigma * sigma for _, sigma in m.rows])
-        maha = cv.mahalanobis_only(self._p, h, r, nu)
-        inn = tuple(full_nu[k] if k in idx else math.nan for k in range(3))
-        if m.gate_mahalanobis is not None and maha > m.gate_mahalanobis:
-            return FixResult(m.t_ns, FixStatus.REJECTED_GATE, inn[0], inn[1], inn[2], maha)
-        dx, self._p, maha = cv.kalman_update(self._p, h, r, nu)
-        self._apply_correction(dx)
-        self._reset_block()
-        self._checkpoint()  # replaces the pre-update one at this time: a rewind to a later time keeps the update
-        return FixResult(m.t_ns, FixStatus.APPLIED, inn[0], inn[1], inn[2], maha)
-
     # ------------------------------------------------------------------ outputs
-    @property
-    def history_samples(self) -> int:
-        """Samples held in the replay ring buffer (bounded by ``history_s`` and ``history_max_samples``)."""
-        return len(self._hist)
-
     @property
     def initialised(self) -> bool:
         """True once a loop fix (or a start pose) has placed the reckoner in the local frame."""
@@ -697,24 +451,6 @@ class Reckoner:
             distance_m=self._dist,
             cov_xy_h=tuple(float(v) for v in p[0:3, 0:3].ravel()),
         )
-
-    def state_at(self, t_ns: int) -> ReckonedState | None:
-        """State at a past time within the history (None outside it, or in the future). Does not change the filter."""
-        if self._t_ns < 0 or t_ns > self._t_ns:
-            return None
-        if t_ns == self._t_ns:
-            return self.state()
-        now = self._snapshot()
-        ckpts = list(self._ckpts)
-        counters = dict(self.counters)
-        try:
-            if not self._rewind_to(t_ns):
-                return None
-            return self.state()
-        finally:
-            self._restore(now)
-            self._ckpts = deque(ckpts)
-            self.counters = counters
 
     def learned(self) -> LearnedParams:
         """Current estimate of the calibration parameters with their 1-sigma uncertainties."""

@@ -192,7 +192,8 @@ class ReckonerConfig(BaseModel):
     - fused yaw source: heading increment = (1 - w) * gyro + w * steering, ``w`` the minimum-variance weight over
       ``fusion_horizon_m`` of path given the current parameter covariance (a typical loop spacing: the heading
       has to hold until the next loop); see :meth:`obu.reckoning.ekf.Reckoner._update_blend_weight`.
-    - lateral slip: ``across_noise_m2pm`` position random walk across the heading.
+    - lateral slip: ``across_noise_m2pm`` position random walk across the heading; the steady-state rear-axle side
+      slip in turns is modelled (``rear_slip_gradient_s2pm``, by default the vehicle profile's figure).
     - priors of the learned parameters: tyre radius +-2 %, steering offset +-0.002 rad at the road wheel
       (~2 deg at the steering wheel), understeer gradient 0 +- 0.01 s^2/m (passenger cars 0.001-0.01), gyro bias
       +-0.02 rad/s; their random walks are slow (per metre, or per second for the gyro bias).
@@ -225,4 +226,7 @@ class ReckonerConfig(BaseModel):
     history_max_samples: int = Field(default=4096, ge=16)
     max_dt_s: float = Field(default=0.5, gt=0.0, description="longer intervals are integrated with gap noise")
     gap_noise_factor: float = Field(default=10.0, ge=1.0, description="process noise multiplier across a gap")
+    rear_slip_gradient_s2pm: float | None = Field(
+        default=None, ge=0.0, le=0.05, description="rear-axle side slip per lateral acceleration, s^2/m; None: the "
+        "vehicle's figure (VehicleGeometry.rear_slip_gradient_s2pm, 0 without one)")
     fix_gate_mahalanobis: float | None = Field(default=None, gt=0.0, description="reject fixes above; None: never")

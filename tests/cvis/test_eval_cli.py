@@ -105,6 +105,7 @@ def test_paper_plots_are_png_files(paper_run: tuple[subprocess.CompletedProcess[
 @pytest.mark.parametrize(("args", "message"), [
     (("paper", "--trials-scale", "0"), "error: --trials-scale 0.0: must be in (0, 10]"),
     (("paper", "--only", "field3"), "error: --only 'field3': unknown row(s) field3"),
+    (("paper", "--workers", "0"), "error: --workers 0: must be between 1 and 16"),
     (("real", "/nonexistent/drive"), "error: /nonexistent/drive: no such drive directory"),
 ])
 def test_bad_arguments_exit_2_with_an_error(args: tuple[str, ...], message: str) -> None:

@@ -159,12 +159,13 @@ T0 = 1_700_000_000_000_000_000
 X0 = -100.0  # front bumper at T0, lane 1 of Main Rd eastbound (y = -5.25 m), driving east
 
 
-def drive_with_offset(map_aid: bool, offset_deg: float) -> list[tuple[float, float | None, str | None]]:
+def drive_with_offset(map_aid: bool, offset_deg: float, lane_model: str = "inflated",
+                      ) -> list[tuple[float, float | None, str | None]]:
     """The car drives straight east along lane 1 at 12 m/s, but its steering sensor reads ``offset_deg`` too far
     left (the reckoner's prior on the offset is +-0.002 rad at the wheel, ~1.8 deg at the steering wheel). Returns
     (true x of the bumper, reported y, reported lane) per report."""
     cfg = TrackerConfig(association=AssociationConfig(acquire=AcquireMode.FIRST),
-                        map_aid=MapAidConfig(enabled=map_aid))
+                        map_aid=MapAidConfig(enabled=map_aid, lane_model=lane_model))
     tr = Tracker(INDEX, PROFILE, config=cfg)
     loop = INDEX.loop("lp_e_link_1")
     on_ns = T0 + round(((25.0 - X0) / SPEED + 0.005) * 1e9)
@@ -185,9 +186,10 @@ def drive_with_offset(map_aid: bool, offset_deg: float) -> list[tuple[float, flo
     return out
 
 
-def test_lane_keeping_measurements_hold_the_lane_against_a_steering_offset() -> None:
+@pytest.mark.parametrize("lane_model", ["inflated", "gauss_markov"])
+def test_lane_keeping_measurements_hold_the_lane_against_a_steering_offset(lane_model: str) -> None:
     plain = drive_with_offset(False, 1.5)
-    aided = drive_with_offset(True, 1.5)
+    aided = drive_with_offset(True, 1.5, lane_model)
     late_plain = [y for x, y, _ in plain if x > 200.0 and y is not None]
     late_aided = [(y, lane) for x, y, lane in aided if x > 200.0 and y is not None]
     assert late_plain and late_aided

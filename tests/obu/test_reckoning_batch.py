@@ -42,13 +42,15 @@ def weaving(n: int, seed: int = 3) -> list[MotionSample]:
     return out
 
 
+@pytest.mark.parametrize("rear_slip", [None, 0.0056])
 @pytest.mark.parametrize("yaw_source", [YawSource.STEERING, YawSource.GYRO])
-def test_batch_equals_online(yaw_source: YawSource) -> None:
+def test_batch_equals_online(yaw_source: YawSource, rear_slip: float | None) -> None:
+    geom = GEOM.model_copy(update={"rear_slip_gradient_s2pm": rear_slip})
     data = weaving(3000)
     params = LearnedParams(
         speed_scale=1.01, steering_offset_rad=1e-3, understeer_gradient_s2pm=0.003, yaw_rate_bias_rps=0.01
     )
-    rk = Reckoner(GEOM, ReckonerConfig(yaw_source=yaw_source), params=params, start_pose=(5.0, -3.0, 1.0))
+    rk = Reckoner(geom, ReckonerConfig(yaw_source=yaw_source), params=params, start_pose=(5.0, -3.0, 1.0))
     online = []
     for s in data:
         rk.step(s)
@@ -56,7 +58,7 @@ def test_batch_equals_online(yaw_source: YawSource) -> None:
         assert st is not None
         online.append((st.x_m, st.y_m, math.cos(st.heading_rad), st.distance_m))
     ref = np.array(online)
-    tr = integrate(samples_to_arrays(data, GEOM), GEOM, params, start_pose=(5.0, -3.0, 1.0), yaw_source=yaw_source)
+    tr = integrate(samples_to_arrays(data, geom), geom, params, start_pose=(5.0, -3.0, 1.0), yaw_source=yaw_source)
     assert ref[-1, 3] > 400.0
     assert np.max(np.abs(tr.x_m - ref[:, 0])) < 1e-7
     assert np.max(np.abs(tr.y_m - ref[:, 1])) < 1e-7

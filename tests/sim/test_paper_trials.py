@@ -182,7 +182,9 @@ def test_a_field_row_scores_both_methods_against_the_published_figures(index: Ro
     plans = pt.plan_experiments(index, seed=3, trials_scale=0.2, keys=["field1"])
     ticks: list[str] = []
     report = pt.run_experiments(index, plans, trials_scale=0.2, progress=ticks.append)
-    assert len(ticks) == pt.count_runs(plans) == 4  # warm-up (ours), truth, paper, ours
+    # one world each for the warm-up and the trial, replayed for the warm-up (ours), the paper's method and ours
+    assert pt.count_worlds(plans) == 2 and pt.count_runs(plans) == 3
+    assert len(ticks) == 5 and sum(t.endswith("(world)") for t in ticks) == 2
     (row,) = report.rows
     assert row.trial_seeds == [3_001_000]
     assert row.metric_names == ["error_trial1_m", "mean_abs_error_m", "mean_error_m", "mpe_pct",

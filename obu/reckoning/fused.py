@@ -1,0 +1,96 @@
+"""Fused yaw source of the reckoner: the gyro-consistency measurement and the blend weight (pure, no I/O).
+
+:class:`FusedMixin` is part of :class:`obu.reckoning.ekf.Reckoner` (split out for size); it is used only with
+``ReckonerConfig.yaw_source = fused``, where the heading increment of each sample is ``(1 - w)`` times the gyro's
+plus ``w`` times the steering's (see :mod:`obu.reckoning.ekf`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from obu.reckoning import covariance as cv
+
+if TYPE_CHECKING:
+    from obu.reckoning.types import ReckonerConfig
+
+
+class FusedMixin:
+    """Block-level updates of the fused yaw source (see the module docstring)."""
+
+    config: ReckonerConfig
+    _p: np.ndarray
+    _h: float
+    _bh0: float
+    _bg: float
+    _bds: float
+    _bdt: float
+    _bdtg: float
+    _gsum: float
+    _ysum: float
+    _ys: float
+    _yb: float
+    _yk: float
+    _bqg: float
+    _bqs: float
+    _w: float
+
+    if TYPE_CHECKING:
+        def _apply_correction(self, dx: np.ndarray) -> None: ...
+
+    def _gyro_consistency_update(self) -> None:
+        """Fused mode: the block-mean gyro minus steering-derived yaw rate measures the gyro bias (and b, K, s).
+
+        Both sensors' errors are modelled as exponentially correlated; over a block of ``t`` seconds (shorter than
+        the correlation times) their white-noise equivalents give the variance (Q_gyro + Q_steer) / t^2 of the
+        mean difference, ``Q`` = accumulated heading variances. That noise is correlated with the heading noise of
+        the blended increment (weight w on the steering): cov = -((1 - w) Q_gyro - w Q_steer) / t, zero for the
+        inverse-variance weight; the update accounts for it (and for the lateral position it drives, D/2 lever).
+        """
+        t = self._bdtg
+        v = abs(self._bds) / self._bdt
+        innovation = (self._gsum - self._ysum) / t - self._bg
+        h = np.zeros(cv.N_STATE)
+        h[cv.IBG] = 1.0
+        h[cv.IB] = self._yb / t
+        h[cv.IK] = self._yk / t
+        h[cv.IS] = self._ys / t
+        qg, qs, w = self._bqg, self._bqs, self._w
+        var = (qg + qs) / (t * t)
+        m = np.zeros(cv.N_STATE)
+        m_h = -((1.0 - w) * qg - w * qs) / t
+        hm = 0.5 * (self._h + self._bh0)
+        lever = 0.5 * abs(self._bds)
+        m[cv.IH] = m_h
+        m[cv.IX] = -math.sin(hm) * lever * m_h
+        m[cv.IY] = math.cos(hm) * lever * m_h
+        dx, self._p = cv.kalman_update_correlated(self._p, h, var, innovation, m)
+        self._apply_correction(dx)
+        self._update_blend_weight(qg, qs, v)
+
+    def _update_blend_weight(self, qg: float, qs: float, v: float) -> None:
+        """Minimum-variance weight of the steering in the fused heading increment, for the next blocks.
+
+        The two increments (gyro minus bias, steering-derived) err by white parts (Q_gyro, Q_steer per block) and
+        by their parameter errors, correlated through P: sensitivities a_g (gyro: -t on the bias) and a_s (steering:
+        b, K, s). Over a horizon of n blocks (``fusion_horizon_m`` / block distance: parameter errors add up
+        coherently, n^2, white ones n) the heading error variance of the blend (1 - w) g + w s is minimised by
+        w = (Q_g - n d' P a_g) / (Q_g + Q_s + n d' P d), d = a_s - a_g, clipped to [0, 1]. An uncertain gyro bias
+        (cold start) leans on the steering; a known one on the gyro (its white noise is far smaller).
+        """
+        dist = abs(self._bds)
+        if dist <= 0.0 or v <= 0.0:
+            return
+        n = max(1.0, self.config.fusion_horizon_m / dist)
+        t = self._bdtg
+        ag = np.zeros(4)
+        ag[3] = -t  # parameter order IS, IB, IK, IBG
+        d = np.array([self._ys, self._yb, self._yk, 0.0]) - ag
+        pp = self._p[cv.PARAMS, cv.PARAMS]
+        pd = pp @ d
+        den = qg + qs + n * float(d @ pd)
+        if den > 0.0:
+            self._w = min(1.0, max(0.0, (qg - n * float(pd @ ag)) / den))
