@@ -1,12 +1,13 @@
-"""Is this calibration mine? The first version of calibration association (pure: no I/O, no clock).
+"""Is this calibration mine? Calibration association (pure: no I/O, no clock; the queue that feeds it is
+:mod:`obu.association_queue`).
 
 Every OBU near a loop receives its calibration message, whichever vehicle actuated it. A candidate calibration is
-**gated** on its own (:func:`gate`) and the candidates whose actuation times lie within ``group_window_s`` of each
-other compete (:func:`decide`): exactly one plausible candidate is accepted, several plausible ones are all
-ambiguous (none is applied: a crossing of a vehicle beside or behind must never calibrate this one), the others
-are rejected, each with a reason the tracker counts. The group window widens with the vehicle's own timing
-uncertainty (``3 sigma_along / speed``, see :func:`group_window_ns`) so that the crossing of a vehicle one headway
-ahead or behind competes with this one's whenever the reckoned position cannot tell them apart.
+**gated** on its own (:func:`gate`) and the candidates whose actuation times lie within each other's rival window
+compete (:func:`decide`): exactly one plausible candidate is accepted, several plausible ones are all ambiguous
+(none is applied: a crossing of a vehicle beside or behind must never calibrate this one), the others are
+rejected, each with a reason the tracker counts. The rival window widens with the vehicle's own timing
+uncertainty (the along-road width of its gate over its speed, see :func:`rival_window_s`) so that the crossing of a
+vehicle one headway ahead or behind competes with this one's whenever the reckoned position cannot tell them apart.
 
 Tracking (the OBU has a fix, its pose is in the map frame): a candidate is plausible when
 
@@ -35,8 +36,36 @@ headway cannot acquire without a better hint) and the vehicle was moving, and:
   e.g. where it was parked at the end of the last trip): the reckoned pose is then in the map frame from the start
   and crossings are gated as when tracking. Without a pose the OBU stays acquiring.
 
-Later versions (issue 4) add the expected next loop (the last fix's downstream list) and the odometry-time signature
-across consecutive loops; :class:`Candidate` and :class:`GateResult` are the extension points.
+Tracking adds two rules of the road and of the odometer, for the candidates inside the position gate:
+
+* **heading** (``wrong_heading``): a vehicle crosses a loop roughly along its lane: the reckoned heading must be
+  within ``max_heading_error_rad`` plus ``sqrt(gate_chi2)`` heading sigmas of the lane's direction (a loop of the
+  opposite direction, or of a crossing road, is never this vehicle's however uncertain its position);
+* **odometry-time signature** (:class:`OdometryCheck`, computed by the queue from the last own fix at loop A): the
+  odometer distance travelled between A's actuation time and the candidate's must match the database's driving
+  distance from A to the candidate's loop (:func:`obu.association_paths.loop_paths`, over the lanes and
+  connections the vehicle may take). A loop that cannot be reached from A (behind A, A's own row, another road) is
+  ``not_downstream``; a reachable one whose distance differs by more than the tolerance is
+  ``odometry_mismatch``. The tolerance (:func:`odometry_tolerance_m`) is the physical bound on the odometer's scale
+  error times the distance, ``scale_error * D + odometry_slack_m + odometry_slack_m_per_rad * turn``, with
+  ``scale_error`` the learned scale's ``odometry_scale_sigmas``-sigma bound clipped to
+  ``[odometry_scale_error_min, odometry_scale_error_max]`` (an unlearned car: the physical bound on a tyre's scale
+  error; a learned one: its posterior), and slack for the detectors' timing and the path-length differences of lane
+  changes and turns. It rejects the crossing of a car one headway ahead or behind in the same lane, which the
+  position gate, wide with the unlearned scale's prior (2 %), cannot: over the corridor's 316 m between rows the
+  tolerance of an unlearned car is 3 % + 1.5 m = 11 m, so the crossing of a car 1 s (12.5 m) ahead or behind is
+  rejected unless this car's own scale error already uses up more than ~1.5 m of that in the car's direction: then
+  both stay ambiguous (missed, never wrong). A scale learned over one pair of loops (posterior sigma ~0.13 %:
+  4 sigmas, 0.5 %, a 3.1 m tolerance), e.g. on an earlier trip, separates them. The price of a hard
+  bound: a car whose true scale error exceeds ``odometry_scale_error_max`` has its own crossings after the first fix
+  rejected as ``odometry_mismatch`` (and so cannot learn its scale): set the bound for the fleet's tyres.
+  Beyond ``odometry_max_distance_m`` since A (or after a fix that was not a loop's, or a start pose) the signature
+  is not applied.
+
+Rival windows (:func:`rival_window_s`): two candidates can both be inside the gate only if this vehicle's reckoned
+positions at their actuation times are at most the gate's along-road width apart, twice its reach ``g`` on either
+side of the prediction (``g = sqrt(gate_chi2 * S_along)``, or the signature's interval when narrower); so a
+candidate waits for rivals over that width in time, ``2 g / speed``, before it can be accepted.
 """
 
 from __future__ import annotations
@@ -47,8 +76,9 @@ from enum import StrEnum
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from obu.association_paths import LoopPath
 from obu.matching import front_bumper_cov, lane_band_mass
-from obu.reckoning.types import LoopFix, ReckonedState
+from obu.reckoning.types import LoopFix, ReckonedState, wrap_angle_rad
 from obu.vehicle import VehicleGeometry
 from protocol.calibration import CalibrationMessage
 
@@ -58,9 +88,15 @@ __all__ = [
     "Candidate",
     "Decision",
     "GateResult",
+    "OdometryCheck",
     "decide",
     "gate",
     "group_window_ns",
+    "odometry_match",
+    "odometry_reason",
+    "odometry_scale_error",
+    "odometry_tolerance_m",
+    "odometry_width_m",
     "rival_window_s",
 ]
 
@@ -104,6 +140,37 @@ class AssociationConfig(BaseModel):
         "would need a longer wait cannot exclude a rival and calls an in-gate crossing ambiguous",
     )
     max_extrapolation_s: float = Field(default=0.5, gt=0.0, description="state extrapolated at most this far")
+    max_heading_error_rad: float = Field(
+        default=0.6, gt=0.0, le=math.pi,
+        description="a loop is crossed at most this far off its lane's direction (plus sqrt(gate_chi2) heading "
+        "sigmas): else wrong_heading")
+    odometry_check: bool = Field(default=True, description="apply the odometry-time signature since the last fix")
+    odometry_scale_error_max: float = Field(
+        default=0.03, gt=0.0, le=0.5,
+        description="physical bound on the odometer's relative scale error (an unlearned car's tyres)")
+    odometry_scale_error_min: float = Field(default=0.003, ge=0.0, le=0.5,
+                                            description="the bound never goes below this, however well learned")
+    odometry_scale_sigmas: float = Field(default=4.0, gt=0.0, le=100.0,
+                                         description="bound from the learned scale: this many posterior sigmas")
+    odometry_slack_m: float = Field(default=1.5, ge=0.0, le=100.0,
+                                    description="absolute slack: detector timing, loop edges, lane-change paths")
+    odometry_slack_m_per_rad: float = Field(default=1.0, ge=0.0, le=100.0,
+                                            description="more slack per radian turned between the loops")
+    odometry_max_distance_m: float = Field(default=2000.0, gt=0.0, le=100_000.0,
+                                           description="farther since the last fix: the signature is not applied")
+
+
+@dataclass(frozen=True, slots=True)
+class OdometryCheck:
+    """The odometry-time signature of a candidate: since the last own fix at loop ``from_loop_id`` the vehicle's
+    odometer advanced ``travelled_m`` (m) by the candidate's actuation time; the database's ``paths`` to the
+    candidate's loop (none: not reachable from A; see :func:`obu.association_paths.loop_paths`) and the relative
+    bound ``scale_error`` on the odometer's scale error (:func:`odometry_scale_error`)."""
+
+    from_loop_id: str
+    travelled_m: float
+    paths: tuple[LoopPath, ...]
+    scale_error: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,7 +178,8 @@ class Candidate:
     """A calibration message with its fix and the reckoned state at its actuation time (None if unknown).
 
     ``lane_width_m`` is the loop lane's width; ``other_lanes_m`` the bands ``(lo, hi)`` of the section's other lanes
-    at the loop, as offsets from the loop lane's centre (left +), metres.
+    at the loop, as offsets from the loop lane's centre (left +), metres. ``odometry``: the signature since the
+    last own fix, None when it does not apply.
     """
 
     msg: CalibrationMessage
@@ -119,6 +187,7 @@ class Candidate:
     predicted: ReckonedState | None
     lane_width_m: float
     other_lanes_m: tuple[tuple[float, float], ...] = ()
+    odometry: OdometryCheck | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -126,10 +195,12 @@ class GateResult:
     """One candidate's own plausibility. Innovations are fix - prediction of the front bumper in road coordinates
     (along the lane, across it to the left), metres; ``chi2`` the gate statistic (NaN when not computed).
 
-    ``in_gate``: timing, speed and the chi-square gate pass. ``plausible``: also the lane: ``strong`` when the loop
-    lane's probability reaches ``min_lane_probability``, weak when it is merely the most probable lane (the
-    position is too uncertain across the road to confirm the lane: such a candidate is accepted only when nothing
-    else in its group is in the gate).
+    ``in_gate``: timing, speed, the chi-square gate, the heading and the odometry pass. ``plausible``: also the
+    lane: ``strong`` when the loop lane's probability reaches ``min_lane_probability``, weak when it is merely the
+    most probable lane (the position is too uncertain across the road to confirm the lane: such a candidate is
+    accepted only when nothing else in its group is in the gate). ``odometry_residual_m``: the odometer distance
+    minus the nearest database distance of the best path, and ``odometry_tolerance_m`` that path's tolerance,
+    metres (NaN when the signature was not applied, or the loop is not reachable).
     """
 
     plausible: bool
@@ -140,6 +211,8 @@ class GateResult:
     lane_probability: float = math.nan
     in_gate: bool = False
     strong: bool = False
+    odometry_residual_m: float = math.nan
+    odometry_tolerance_m: float = math.nan
 
 
 def _speed_reason(cand: Candidate, config: AssociationConfig) -> str | None:
@@ -194,12 +267,22 @@ def gate(cand: Candidate, geometry: VehicleGeometry, config: AssociationConfig, 
     lane_p = lane_band_mass(offset, sigma_c, -half, half)
     if chi2 > config.gate_chi2:
         return GateResult(False, "outside_gate", chi2, along, across, lane_p)
+    sigma_h = math.sqrt(max(st.cov_xy_h[8], 0.0) + fix.sigma_heading_rad**2)
+    heading_error = abs(wrap_angle_rad(fix.road_heading_rad - st.heading_rad))
+    if heading_error > config.max_heading_error_rad + math.sqrt(config.gate_chi2) * sigma_h:
+        return GateResult(False, "wrong_heading", chi2, along, across, lane_p)
+    residual = tol = math.nan
+    if cand.odometry is not None:
+        odo_reason, residual, tol = odometry_match(cand.odometry, config)
+        if odo_reason is not None:
+            return GateResult(False, odo_reason, chi2, along, across, lane_p, odometry_residual_m=residual,
+                              odometry_tolerance_m=tol)
     if lane_p >= config.min_lane_probability:
-        return GateResult(True, "in_gate", chi2, along, across, lane_p, in_gate=True, strong=True)
+        return GateResult(True, "in_gate", chi2, along, across, lane_p, True, True, residual, tol)
     best_other = max((lane_band_mass(offset, sigma_c, lo, hi) for lo, hi in cand.other_lanes_m), default=0.0)
     if lane_p > best_other or sigma_c >= cand.lane_width_m:  # likeliest lane, or lanes not resolvable at all
-        return GateResult(True, "in_gate_weak_lane", chi2, along, across, lane_p, in_gate=True)
-    return GateResult(False, "wrong_lane", chi2, along, across, lane_p, in_gate=True)
+        return GateResult(True, "in_gate_weak_lane", chi2, along, across, lane_p, True, False, residual, tol)
+    return GateResult(False, "wrong_lane", chi2, along, across, lane_p, True, False, residual, tol)
 
 
 def decide(results: list[GateResult]) -> list[tuple[Decision, str]]:
@@ -226,21 +309,73 @@ def decide(results: list[GateResult]) -> list[tuple[Decision, str]]:
     return out
 
 
-def group_window_ns(config: AssociationConfig, state: ReckonedState | None, geometry: VehicleGeometry) -> int:
-    """How far apart in actuation time two candidates still compete, ns: ``group_window_s``, widened to the
-    vehicle's along-road gate in time, ``sqrt(gate_chi2) * sigma_along / speed`` (a rival crossing that far ahead
-    or behind could still fall inside the gate), capped at ``max_rival_window_s`` (see :func:`rival_window_s`)."""
-    return round(min(rival_window_s(config, state, geometry), config.max_rival_window_s) * 1e9)
+def odometry_scale_error(config: AssociationConfig, sigma_speed_scale: float) -> float:
+    """The relative bound on the odometer's scale error: ``odometry_scale_sigmas`` posterior sigmas of the learned
+    scale (``sigma_speed_scale``; 0 or NaN: unknown), within ``[odometry_scale_error_min, _max]``."""
+    if not (sigma_speed_scale > 0.0 and math.isfinite(sigma_speed_scale)):
+        return config.odometry_scale_error_max
+    bound = config.odometry_scale_sigmas * sigma_speed_scale
+    return min(max(bound, config.odometry_scale_error_min), config.odometry_scale_error_max)
 
 
-def rival_window_s(config: AssociationConfig, state: ReckonedState | None, geometry: VehicleGeometry) -> float:
-    """The uncapped rival window of :func:`group_window_ns`, seconds (inf when stopped with a known pose)."""
+def odometry_tolerance_m(config: AssociationConfig, path: LoopPath, scale_error: float) -> float:
+    """How far the odometer distance may lie outside a path's distance interval, metres (module docstring)."""
+    return scale_error * path.hi_m + config.odometry_slack_m + config.odometry_slack_m_per_rad * path.turn_rad
+
+
+def odometry_match(check: OdometryCheck, config: AssociationConfig) -> tuple[str | None, float, float]:
+    """``(reason, residual_m, tolerance_m)``: reason None when the odometer distance matches a path to the
+    candidate's loop (within the path's tolerance), else ``not_downstream`` / ``odometry_mismatch``; the residual
+    (odometer minus the nearest distance of the path) and the tolerance of the best path (the smallest
+    residual-to-tolerance ratio), metres (NaN without a path)."""
+    best: tuple[float, float, float] | None = None
+    for path in check.paths:
+        tol = odometry_tolerance_m(config, path, check.scale_error)
+        residual = check.travelled_m - min(max(check.travelled_m, path.lo_m), path.hi_m)
+        ratio = abs(residual) / tol if tol > 0.0 else (0.0 if residual == 0.0 else math.inf)
+        if best is None or ratio < best[0]:
+            best = (ratio, residual, tol)
+    if best is None:
+        return "not_downstream", math.nan, math.nan
+    return (None if best[0] <= 1.0 else "odometry_mismatch"), best[1], best[2]
+
+
+def odometry_reason(check: OdometryCheck, config: AssociationConfig) -> str | None:
+    """None when the odometer distance matches a path to the candidate's loop, else the rejection reason."""
+    return odometry_match(check, config)[0]
+
+
+def odometry_width_m(check: OdometryCheck, config: AssociationConfig) -> float:
+    """The width of the odometer distances the signature lets through (the widest path's), metres; 0 when the
+    loop is not reachable (the candidate is rejected whatever its rivals)."""
+    return max((p.hi_m - p.lo_m + 2.0 * odometry_tolerance_m(config, p, check.scale_error) for p in check.paths),
+               default=0.0)
+
+
+def group_window_ns(config: AssociationConfig, state: ReckonedState | None, geometry: VehicleGeometry,
+                    odometry: OdometryCheck | None = None) -> int:
+    """How far apart in actuation time two candidates still compete, ns: :func:`rival_window_s`, capped at
+    ``max_rival_window_s``."""
+    return round(min(rival_window_s(config, state, geometry, odometry), config.max_rival_window_s) * 1e9)
+
+
+def rival_window_s(config: AssociationConfig, state: ReckonedState | None, geometry: VehicleGeometry,
+                   odometry: OdometryCheck | None = None) -> float:
+    """The uncapped rival window, seconds: ``group_window_s``, widened to the time the vehicle takes to cover the
+    along-road width of its gate, ``2 sqrt(gate_chi2) sigma_along / speed`` (two crossings both inside the gate can
+    be that far apart; module docstring), or the signature's width (:func:`odometry_width_m`) when narrower. A
+    candidate whose loop is not reachable gets ``group_window_s`` (it is rejected anyway)."""
     base_s = config.group_window_s
     if state is not None:
         pxx, pxy, pyy = front_bumper_cov(state, geometry)
         c, s = math.cos(state.heading_rad), math.sin(state.heading_rad)
         sigma_along = math.sqrt(max(c * c * pxx + 2.0 * c * s * pxy + s * s * pyy, 0.0))
+        width_m = 2.0 * math.sqrt(config.gate_chi2) * sigma_along
+        if odometry is not None:
+            if not odometry.paths:
+                return base_s
+            width_m = min(width_m, odometry_width_m(odometry, config))
         speed = abs(state.speed_mps)
-        reach_s = math.sqrt(config.gate_chi2) * sigma_along / speed if speed > 0.1 else 0.0
+        reach_s = width_m / speed if speed > 0.1 else 0.0
         base_s = max(base_s, reach_s)
     return base_s

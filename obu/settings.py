@@ -15,7 +15,9 @@ Units are in the field names (``_s`` seconds, ``_hz`` hertz, ``_m`` metres, ``_n
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -26,7 +28,8 @@ from cvis.net import ZenohSettings
 from cvis.settings_files import SettingsError, TomlLayeredSettings, load_layered
 from obu.association import AcquireMode, AssociationConfig
 from obu.profile import BUILTIN_PROFILES, ProfileError, VehicleProfile, find_profile
-from obu.tracker import Method, TrackerConfig
+from obu.tracker import Method, Tracker, TrackerConfig
+from obu.vehicle import VehicleGeometry
 from protocol.ids import Id
 from road_db import default_db_path
 from road_db.formats.json import load_road_db
@@ -38,10 +41,13 @@ __all__ = [
     "ObuSettings",
     "SettingsError",
     "StartHint",
+    "StartPose",
     "StateSettings",
     "SubscriptionSettings",
+    "apply_start_pose",
     "load_resources",
     "load_settings",
+    "start_pose",
     "tracker_config",
 ]
 
@@ -99,14 +105,31 @@ class CanFeedSettings(_Group):
 
 
 class StartHint(_Group):
-    """Where the vehicle starts, if known: its first calibration must come from a loop of ``section_id`` (and
-    ``lane_id``), and before that the OBU subscribes to that section and the ones downstream only."""
+    """Where the vehicle starts, if known.
+
+    * A hint (``acquire = "hint"``): its first calibration must come from a loop of ``section_id`` (and
+      ``lane_id``), and before that the OBU subscribes to that section and the ones downstream only.
+    * A start pose (``acquire = "pose"``, the default when a pose is given), e.g. where the car was parked at the
+      end of the last trip: the reckoner starts from it in the map frame, so the first crossing is gated on the
+      reckoned position like any later one (:meth:`obu.tracker.Tracker.set_start_pose`). The pose is the **front
+      bumper centre** (as in a position report), either in the database's local frame (``x_m``, ``y_m``,
+      ``heading_deg`` counter-clockwise from east) or on a lane (``section_id``, ``lane_id``, ``s_m`` along the
+      section, heading the lane's), with its 1-sigma uncertainties along and across the heading and of the heading.
+      Give ``section_id`` with an ``x_m``/``y_m`` pose too, to narrow the first subscriptions.
+    """
 
     section_id: Id | None = None
     lane_id: Id | None = None
-    acquire: Literal["hint", "first"] | None = Field(
-        default=None, description="hint: only a crossing on the hint; first: the first lone crossing. Default: "
-        "hint with a section_id, else first")
+    acquire: Literal["hint", "first", "pose"] | None = Field(
+        default=None, description="hint: only a crossing on the hint; first: the first lone crossing; pose: gate "
+        "on the start pose. Default: pose with a pose, else hint with a section_id, else first")
+    x_m: float | None = Field(default=None, ge=-1e7, le=1e7, description="front bumper, local frame")
+    y_m: float | None = Field(default=None, ge=-1e7, le=1e7)
+    heading_deg: float | None = Field(default=None, ge=-360.0, le=360.0, description="counter-clockwise from east")
+    s_m: float | None = Field(default=None, ge=0.0, le=100_000.0, description="front bumper along section_id")
+    sigma_along_m: float = Field(default=5.0, gt=0.0, le=10_000.0)
+    sigma_across_m: float = Field(default=1.0, gt=0.0, le=10_000.0)
+    sigma_heading_deg: float = Field(default=5.0, gt=0.0, le=180.0)
 
     @model_validator(mode="after")
     def _check(self) -> StartHint:
@@ -114,7 +137,75 @@ class StartHint(_Group):
             raise ValueError("start.lane_id needs start.section_id")
         if self.acquire == "hint" and self.section_id is None:
             raise ValueError("start.acquire 'hint' needs start.section_id (else the OBU never acquires)")
+        xyh = (self.x_m, self.y_m, self.heading_deg)
+        if any(v is not None for v in xyh) and any(v is None for v in xyh):
+            raise ValueError("a start pose in the local frame needs all of start.x_m, start.y_m, start.heading_deg")
+        if self.s_m is not None:
+            if self.lane_id is None:
+                raise ValueError("start.s_m (a pose on a lane) needs start.section_id and start.lane_id")
+            if self.x_m is not None:
+                raise ValueError("give the start pose either as x_m/y_m/heading_deg or as a lane's s_m, not both")
+        if self.acquire == "pose" and not self.has_pose:
+            raise ValueError("start.acquire 'pose' needs a pose: x_m, y_m, heading_deg, or section_id, lane_id, s_m")
+        if self.has_pose and self.acquire in ("hint", "first"):
+            raise ValueError(f"a start pose is used with start.acquire 'pose', not {self.acquire!r}")
         return self
+
+    @property
+    def has_pose(self) -> bool:
+        return self.x_m is not None or self.s_m is not None
+
+    @property
+    def mode(self) -> AcquireMode:
+        """The acquisition rule: as given, else pose / hint / first (see ``acquire``)."""
+        if self.acquire is not None:
+            return AcquireMode(self.acquire)
+        if self.has_pose:
+            return AcquireMode.POSE
+        return AcquireMode.HINT if self.section_id is not None else AcquireMode.FIRST
+
+
+@dataclass(frozen=True, slots=True)
+class StartPose:
+    """A start pose as :meth:`obu.tracker.Tracker.set_start_pose` takes it: the **rear-axle centre** in the local
+    frame (m), heading (rad, counter-clockwise from east), 1-sigma along / across the heading (m) and of it (rad)."""
+
+    x_m: float
+    y_m: float
+    heading_rad: float
+    sigma_along_m: float
+    sigma_across_m: float
+    sigma_heading_rad: float
+
+
+def start_pose(hint: StartHint, index: RoadIndex, geometry: VehicleGeometry) -> StartPose | None:
+    """The start pose of the settings (front bumper moved back to the rear axle by ``wheelbase + front overhang``),
+    None without one. Raises ``ValueError`` when ``s_m`` is not on the section or the lane does not exist there."""
+    if hint.s_m is not None and hint.section_id is not None and hint.lane_id is not None:
+        length = index.section_length_m(hint.section_id)
+        if hint.s_m > length:
+            raise ValueError(f"{hint.s_m:g} m is beyond the end of section {hint.section_id!r} ({length:.1f} m)")
+        if hint.lane_id not in {la.id for la in index.lanes_at(hint.section_id, hint.s_m)}:
+            raise ValueError(f"lane {hint.lane_id!r} does not exist at s = {hint.s_m:g} m of {hint.section_id!r}")
+        pose = index.pose_at(hint.section_id, hint.s_m, index.lane(hint.lane_id).centre_offset_m)
+        x_m, y_m, heading = pose.x_m, pose.y_m, pose.heading_rad
+    elif hint.x_m is not None and hint.y_m is not None and hint.heading_deg is not None:
+        x_m, y_m, heading = hint.x_m, hint.y_m, math.radians(hint.heading_deg)
+    else:
+        return None
+    lever = geometry.wheelbase_m + geometry.front_overhang_m
+    return StartPose(x_m - lever * math.cos(heading), y_m - lever * math.sin(heading), heading,
+                     hint.sigma_along_m, hint.sigma_across_m, math.radians(hint.sigma_heading_deg))
+
+
+def apply_start_pose(tracker: Tracker, hint: StartHint, index: RoadIndex, t_ns: int) -> bool:
+    """Give ``tracker`` the settings' start pose at ``t_ns`` (before its first sample); False without a pose."""
+    pose = start_pose(hint, index, tracker.geometry)
+    if pose is None:
+        return False
+    tracker.set_start_pose(t_ns, pose.x_m, pose.y_m, pose.heading_rad, sigma_along_m=pose.sigma_along_m,
+                           sigma_across_m=pose.sigma_across_m, sigma_heading_rad=pose.sigma_heading_rad)
+    return True
 
 
 class SubscriptionSettings(_Group):
@@ -157,6 +248,12 @@ class ObuSettings(TomlLayeredSettings):
     subscriptions: SubscriptionSettings = Field(default_factory=SubscriptionSettings)
     state: StateSettings = Field(default_factory=StateSettings)
 
+
+    @model_validator(mode="after")
+    def _check_pose_method(self) -> ObuSettings:
+        if self.start.mode is AcquireMode.POSE and self.method is Method.PAPER:
+            raise ValueError("start.acquire 'pose' needs method 'ours' (the paper's method has no covariance)")
+        return self
 
     @property
     def can_channel(self) -> str | None:
@@ -217,6 +314,10 @@ def load_resources(settings: ObuSettings, where: str = "settings") -> tuple[Road
         if lane_section != hint.section_id:
             raise fail("start.lane_id", f"lane {hint.lane_id!r} is on section {lane_section!r}, not on "
                        f"start.section_id {hint.section_id!r}")
+    try:
+        start_pose(hint, index, profile.geometry)
+    except ValueError as exc:
+        raise fail("start.s_m", exc) from None
     log_file = settings.can.log_file
     if log_file is not None and not log_file.is_file():
         raise fail("can.log_file", f"no such file {log_file}")
@@ -228,11 +329,8 @@ def load_resources(settings: ObuSettings, where: str = "settings") -> tuple[Road
 
 
 def tracker_config(settings: ObuSettings) -> TrackerConfig:
-    """The tracker's configuration: defaults plus the start hint's acquisition rule."""
+    """The tracker's configuration: defaults plus the start hint's acquisition rule (with ``acquire = "pose"``
+    the daemon also gives the tracker the pose: :func:`apply_start_pose`)."""
     hint = settings.start
-    if hint.acquire is not None:
-        mode = AcquireMode(hint.acquire)
-    else:
-        mode = AcquireMode.HINT if hint.section_id is not None else AcquireMode.FIRST
-    return TrackerConfig(association=AssociationConfig(acquire=mode, start_section_id=hint.section_id,
+    return TrackerConfig(association=AssociationConfig(acquire=hint.mode, start_section_id=hint.section_id,
                                                        start_lane_id=hint.lane_id))

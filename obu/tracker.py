@@ -8,11 +8,10 @@ Flow
 ----
 * :meth:`Tracker.on_sample` feeds the reckoner (``ours``: :class:`obu.reckoning.ekf.Reckoner`; ``paper``:
   :class:`obu.reckoning.paper.PaperReckoner`).
-* :meth:`Tracker.on_calibration` checks a message against the road database (:mod:`obu.fixes`), drops duplicates
-  (same RSU, loop and actuation time: a re-sent message) and queues it. A queued message is decided
-  (:mod:`obu.association`) once ``decision_delay_s`` has passed since its arrival (so that a rival crossing of the
-  same loop row, by a vehicle beside this one, can arrive and make both ambiguous) and the samples have reached its
-  actuation time (or ``max_wait_s`` has passed). Method ``ours`` applies an accepted crossing **at its actuation
+* :meth:`Tracker.on_calibration` hands a message to the association queue (:mod:`obu.association_queue`): checked
+  against the road database, duplicates dropped, queued until its rivals' window has passed and the samples have
+  reached its actuation time, then decided (:mod:`obu.association`: position gate, lane, heading, and the
+  odometry-time signature since the last own fix). Method ``ours`` applies an accepted crossing **at its actuation
   time** (the reckoner replays the samples since then); method ``paper`` decides at once and applies it **at
   arrival** (the paper's calibration steps 1-4), its association gate using the current state extrapolated back to
   the actuation time. Decided outcomes are collected; :meth:`Tracker.drain_outcomes` returns them.
@@ -20,11 +19,7 @@ Flow
   :class:`~obu.map_aiding.MapAider` may apply a lane-keeping pseudo-measurement (suspended during lane changes and
   in intersections). A fix taken while the vehicle still turns (reckoned yaw rate above ``turning_yaw_rate_rps``)
   gets a wide heading sigma: the "parallel to the lane at a loop" assumption does not hold there.
-* Competition: a ready message is gated together with every queued message chained to it within their windows,
-  but only the ready ones are decided (the others wait for their own rivals); a candidate that would be accepted
-  is ambiguous instead when a rival decided earlier lies within its window (the same strong/in-gate rule as
-  :func:`obu.association.decide`). :meth:`Tracker.set_start_pose` gives the OBU a start pose (association
-  ``acquire = "pose"``).
+* :meth:`Tracker.set_start_pose` gives the OBU a start pose (association ``acquire = "pose"``).
 * :meth:`Tracker.on_own_fix` (evaluation only, never called by the daemon): a :class:`LoopFix` known to be this
   vehicle's own and already built, e.g. a driving simulator's virtual calibration point (the vehicle's exact pose).
   It skips the message checks, the association and the turning-heading widening, and is applied with the timing of
@@ -48,37 +43,26 @@ Status rules (:class:`TrackerConfig` holds the thresholds)
 from __future__ import annotations
 
 import math
-from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from enum import StrEnum
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from obu.association import (
-    AssociationConfig,
-    Candidate,
-    Decision,
-    GateResult,
-    decide,
-    gate,
-    group_window_ns,
-    rival_window_s,
-)
-from obu.fixes import FixConfig, FixError, build_fix, check_message
+from obu.association import AssociationConfig, Decision
+from obu.association_queue import AppliedFix, AssociationQueue, CalibrationOutcome, extrapolate
+from obu.fixes import FixConfig
 from obu.map_aiding import MapAidConfig, MapAider
 from obu.matching import MapMatcher, MatchConfig, MatchResult, front_bumper_cov, sigma_across_m, sigma_along_m
 from obu.profile import VehicleProfile
 from obu.reckoning.ekf import Reckoner
 from obu.reckoning.paper import PaperReckoner
-from obu.reckoning.types import FixResult, LearnedParams, LoopFix, ReckonedState, ReckonerConfig, wrap_angle_rad
+from obu.reckoning.types import LearnedParams, LoopFix, ReckonedState, ReckonerConfig
 from obu.sample import FLAG_GAP, FLAG_STALE_STEERING, MotionSample
 from protocol.calibration import CalibrationMessage
 from protocol.position import ErrorEllipse, PositionFlag, PositionReport, PositionStatus, Provenance
 from road_db.index import RoadIndex
 
 __all__ = ["CalibrationOutcome", "Method", "Tracker", "TrackerConfig"]
-
-_RECENT_NS = 10_000_000_000  # decided candidates remembered this long (rivals of later ones)
 
 
 class Method(StrEnum):
@@ -111,64 +95,11 @@ class TrackerConfig(BaseModel):
 
 
 @dataclass(frozen=True, slots=True)
-class CalibrationOutcome:
-    """What became of one calibration message (``gate`` and ``fix_result`` when it got that far)."""
-
-    rsu_id: str
-    loop_id: str
-    actuate_time_ns: int
-    received_at_ns: int
-    decision: Decision
-    reason: str
-    gate: GateResult | None = None
-    fix_result: FixResult | None = None
-
-
-@dataclass(slots=True)
-class _Pending:
-    msg: CalibrationMessage
-    received_at_ns: int
-    window_ns: int
-    capped: bool = False
-    """The rival window the gate needs is longer than the longest wait: an acceptance would be a guess."""
-
-
-@dataclass(frozen=True, slots=True)
-class _OwnFix:
-    fix: LoopFix
-    received_at_ns: int
-    section_id: str
-    s_m: float
-    lane_id: str | None
-    source_id: str
-    loop_id: str
-
-
-@dataclass(frozen=True, slots=True)
 class _Provenance:
     rsu_id: str
     loop_id: str
     actuate_time_ns: int
     odometer_m: float
-
-
-def _extrapolate(st: ReckonedState, dt_s: float) -> ReckonedState:
-    """The state moved by ``dt_s`` (may be negative) along its arc: constant speed and yaw rate."""
-    if dt_s == 0.0:
-        return st
-    dist = st.speed_mps * dt_s
-    dh = st.yaw_rate_rps * dt_s
-    h_mid = st.heading_rad + 0.5 * dh
-    return ReckonedState(
-        t_ns=st.t_ns + round(dt_s * 1e9),
-        x_m=st.x_m + dist * math.cos(h_mid),
-        y_m=st.y_m + dist * math.sin(h_mid),
-        heading_rad=wrap_angle_rad(st.heading_rad + dh),
-        speed_mps=st.speed_mps,
-        yaw_rate_rps=st.yaw_rate_rps,
-        distance_m=st.distance_m + abs(dist),
-        cov_xy_h=st.cov_xy_h,
-    )
 
 
 def _ellipse(cov: tuple[float, float, float]) -> ErrorEllipse:
@@ -209,28 +140,19 @@ class Tracker:
         if self.method is Method.OURS and cfg.map_aid.enabled:
             self._aider = MapAider(index, self.geometry, cfg.map_aid)
         self._calibrated = False
-        assoc = cfg.association
-        self._delay_ns = 0 if self.method is Method.PAPER else round(assoc.decision_delay_s * 1e9)
-        self._wait_ns = round(assoc.max_wait_s * 1e9)
-        self._window_ns = round(assoc.group_window_s * 1e9)
-        self._pending: list[_Pending] = []
-        self._own: list[_OwnFix] = []
-        # in-gate candidates decided: (when, actuation time, window, strong)
-        self._recent: deque[tuple[int, int, int, bool]] = deque()
-        self._outcomes: list[CalibrationOutcome] = []
-        self._seen: set[tuple[str, str, int]] = set()
-        self._seen_order: deque[tuple[str, str, int]] = deque()
         self._seq = 0
         self._now_ns = -1
         self._last_sample_ns: int | None = None
         self._last_flags = 0
-        self._last_fix_ns = -1
         self._provenance: _Provenance | None = None
         self._report_flags: set[str] = set()
         self.counters: dict[str, int] = dict.fromkeys(
             ("samples", "samples_stale_steering", "samples_gap", "calibrations_received", "calibrations_accepted",
              "calibrations_rejected", "calibrations_ambiguous", "bad_messages", "duplicates", "fixes_applied",
              "fixes_rejected_by_reckoner", "pending_dropped", "reports", "own_fixes"), 0)
+        self._queue = AssociationQueue(index, self.geometry, self._reckoner, cfg, self.counters,
+                                       paper=self.method is Method.PAPER, on_applied=self._applied,
+                                       on_not_accepted=self._flag_not_accepted)
 
     # -- inputs --------------------------------------------------------------------------------------------------
     def on_sample(self, sample: MotionSample) -> None:
@@ -253,38 +175,15 @@ class Tracker:
         waits (the final one then comes from :meth:`drain_outcomes`), else the decision."""
         self.counters["calibrations_received"] += 1
         self._advance_time(received_at_ns, process=False)
-        key = (msg.rsu_id, msg.loop_id, msg.actuate_time_ns)
-        if key in self._seen:
-            self.counters["duplicates"] += 1
-            return self._finish(msg, received_at_ns, Decision.REJECTED, "duplicate", count=False)
-        try:
-            check_message(self.index, msg, self.config.fixes)
-        except FixError as exc:
-            self.counters["bad_messages"] += 1
-            return self._finish(msg, received_at_ns, Decision.REJECTED, exc.code)
-        self._remember(key)
-        if msg.actuate_time_ns <= self._last_fix_ns:
-            return self._finish(msg, received_at_ns, Decision.REJECTED, "older_than_last_fix")
-        if msg.actuate_time_ns > received_at_ns + self._wait_ns:
-            return self._finish(msg, received_at_ns, Decision.REJECTED, "actuation_in_future")
-        assoc = self.config.association
-        capped = False
-        if self._reckoner.initialised:
-            state = self._reckoner.state()
-            window = max(self._window_ns, group_window_ns(assoc, state, self.geometry))
-            capped = rival_window_s(assoc, state, self.geometry) > assoc.max_rival_window_s
-        else:
-            window = max(self._window_ns, round(assoc.acquire_window_s * 1e9))
-        self._pending.append(_Pending(msg, received_at_ns, window, capped))
-        if len(self._pending) > self.config.max_pending:
-            old = self._pending.pop(0)
-            self.counters["pending_dropped"] += 1
-            self._finish(old.msg, old.received_at_ns, Decision.REJECTED, "queue_full")
-        before = len(self._outcomes)
+        queue = self._queue
+        done = queue.offer(msg, received_at_ns)
+        if done is not None:
+            return done
+        before = queue.decided
         self._process()
-        for out in self._outcomes[before:]:
-            if out.rsu_id == msg.rsu_id and out.loop_id == msg.loop_id and out.actuate_time_ns == msg.actuate_time_ns:
-                return out
+        out = queue.take_outcome(msg, before)
+        if out is not None:
+            return out
         return CalibrationOutcome(msg.rsu_id, msg.loop_id, msg.actuate_time_ns, received_at_ns, Decision.PENDING,
                                   "waiting")
 
@@ -312,13 +211,13 @@ class Tracker:
             raise ValueError(f"Tracker.on_own_fix: s_m must be finite, got {s_m!r} (fix at t_ns={fix.t_ns})")
         self.counters["own_fixes"] += 1
         self._advance_time(received_at_ns, process=False)
-        self._own.append(_OwnFix(fix, received_at_ns, section_id, s_m, lane_id, source_id, loop_id))
+        self._queue.offer_own(fix, received_at_ns, section_id=section_id, s_m=s_m, lane_id=lane_id,
+                              source_id=source_id, loop_id=loop_id)
         self._process()
 
     def drain_outcomes(self) -> list[CalibrationOutcome]:
         """The outcomes decided since the last call (every message ends up here exactly once, duplicates too)."""
-        out, self._outcomes = self._outcomes, []
-        return out
+        return self._queue.drain()
 
     def flush(self, t_ns: int) -> None:
         """Decide every queued calibration now (end of a replay): time advances to ``t_ns``, waits end. A group
@@ -326,26 +225,12 @@ class Tracker:
         self._advance_time(t_ns, process=False)
         if self._aider is not None:
             self.counters.update(self._aider.counters)
-        while self._own:
-            self._apply_own(self._own.pop(0))
-        last_ns = self._last_sample_ns if self._last_sample_ns is not None else -1
-        while self._pending:
-            first = self._pending[0]
-            group = self._closure(first)
-            for p in group:
-                self._pending.remove(p)
-            if any(p.msg.actuate_time_ns + p.window_ns > last_ns for p in group):
-                # the data ends before the rivals' window closes: a crossing decided now could be another
-                # vehicle's whose own message never came (a cut replay); undecided is the safe answer
-                for p in group:
-                    self._finish(p.msg, p.received_at_ns, Decision.REJECTED, "undecided_at_end")
-                continue
-            self._decide(group, set())
+        self._queue.flush(self._now_ns, self._last_sample_ns)
 
     @property
     def pending(self) -> int:
         """Calibration messages waiting for a decision."""
-        return len(self._pending)
+        return self._queue.pending
 
     @property
     def calibrated(self) -> bool:
@@ -364,191 +249,34 @@ class Tracker:
         self._advance_time(t_ns, process=False)
         self._reckoner.set_pose(x_m, y_m, heading_rad, sigma_along_m=sigma_along_m, sigma_across_m=sigma_across_m,
                                 sigma_heading_rad=sigma_heading_rad)
+        self._queue.start_pose_set()
 
     def learned(self) -> LearnedParams:
         """The reckoner's learned parameters (persist them for the next trip)."""
         return self._reckoner.learned()
 
-    # -- association ---------------------------------------------------------------------------------------------
-    def _remember(self, key: tuple[str, str, int]) -> None:
-        self._seen.add(key)
-        self._seen_order.append(key)
-        while len(self._seen_order) > self.config.duplicate_memory:
-            self._seen.discard(self._seen_order.popleft())
-
-    def _finish(self, msg: CalibrationMessage, received_at_ns: int, decision: Decision, reason: str, *,
-                gate_result: GateResult | None = None, fix_result: FixResult | None = None,
-                count: bool = True) -> CalibrationOutcome:
-        out = CalibrationOutcome(msg.rsu_id, msg.loop_id, msg.actuate_time_ns, received_at_ns, decision, reason,
-                                 gate_result, fix_result)
-        if count:
-            self.counters[f"calibrations_{decision.value}"] += 1
-            key = f"{decision.value}.{reason}"
-            self.counters[key] = self.counters.get(key, 0) + 1
-            if decision is not Decision.ACCEPTED:
-                self._report_flags.add(PositionFlag.CALIBRATION_REJECTED.value)
-        self._outcomes.append(out)
-        return out
+    # -- association (obu.association_queue) ---------------------------------------------------------------------
+    def _flag_not_accepted(self) -> None:
+        self._report_flags.add(PositionFlag.CALIBRATION_REJECTED.value)
 
     def _advance_time(self, t_ns: int, *, process: bool = True) -> None:
         if t_ns > self._now_ns:
             self._now_ns = t_ns
-        if process and (self._pending or self._own):
+        if process and self._queue.busy:
             self._process()
 
-    def _ready(self, p: _Pending) -> bool:
-        now = self._now_ns
-        if self.method is Method.PAPER:
-            return True
-        if now < p.received_at_ns + max(self._delay_ns, p.window_ns):
-            return False
-        reached = self._last_sample_ns is not None and self._last_sample_ns >= p.msg.actuate_time_ns
-        return reached or now >= p.received_at_ns + self._wait_ns
+    def _process(self) -> None:
+        self._queue.process(self._now_ns, self._last_sample_ns)
 
-    def _own_ready(self, own: _OwnFix) -> bool:
-        if self.method is Method.PAPER:
-            return True
-        reached = self._last_sample_ns is not None and self._last_sample_ns >= own.fix.t_ns
-        return reached or self._now_ns >= own.received_at_ns + self._wait_ns
-
-    def _apply_own(self, own: _OwnFix) -> None:
-        fix = own.fix
-        out = CalibrationOutcome(own.source_id, own.loop_id, fix.t_ns, own.received_at_ns, Decision.REJECTED,
-                                 "older_than_last_fix")
-        if fix.t_ns > self._last_fix_ns:
-            predicted = self._predict(fix.t_ns)
-            result = self._reckoner.apply_fix(fix)
-            if result.applied:
-                odometer = predicted.distance_m if predicted is not None else 0.0
-                self._applied(own.source_id, own.loop_id, fix.t_ns, own.section_id, own.s_m, own.lane_id, odometer)
-                out = replace(out, decision=Decision.ACCEPTED, reason="own_fix", fix_result=result)
-            else:
-                self.counters["fixes_rejected_by_reckoner"] += 1
-                out = replace(out, reason=f"reckoner_{result.status.value}", fix_result=result)
-        if out.decision is not Decision.ACCEPTED:
-            key = f"own_fixes_rejected.{out.reason}"
-            self.counters[key] = self.counters.get(key, 0) + 1
-            self._report_flags.add(PositionFlag.CALIBRATION_REJECTED.value)
-        self._outcomes.append(out)
-
-    def _applied(self, rsu_id: str, loop_id: str, t_ns: int, section_id: str, s_m: float, lane_id: str | None,
-                 odometer_m: float) -> None:
+    def _applied(self, fix: AppliedFix) -> None:
         """Bookkeeping after the reckoner applied a fix: calibrated, provenance, matcher hint, aider reset."""
         self.counters["fixes_applied"] += 1
         self._calibrated = True
-        self._last_fix_ns = t_ns
-        if self.method is Method.PAPER:
-            cur = self._reckoner.state()
-            odometer_m = cur.distance_m if cur is not None else odometer_m
-        self._provenance = _Provenance(rsu_id, loop_id, t_ns, odometer_m)
-        self._matcher.set_hint(section_id, s_m, lane_id, t_ns)
+        self._provenance = _Provenance(fix.rsu_id, fix.loop_id, fix.t_ns, fix.odometer_m)
+        self._matcher.set_hint(fix.section_id, fix.s_m, fix.lane_id, fix.t_ns)
         if self._aider is not None:
             self._aider.reset()
         self._report_flags.add(PositionFlag.CALIBRATED.value)
-
-    def _closure(self, seed: _Pending) -> list[_Pending]:
-        """The queued messages chained to ``seed``: each within the window of another member (time order)."""
-        group = [seed]
-        rest = [p for p in self._pending if p is not seed]
-        grown = True
-        while grown and rest:
-            grown = False
-            for q in list(rest):
-                t_q = q.msg.actuate_time_ns
-                if any(abs(t_q - m.msg.actuate_time_ns) <= max(q.window_ns, m.window_ns) for m in group):
-                    group.append(q)
-                    rest.remove(q)
-                    grown = True
-        return sorted(group, key=lambda p: p.msg.actuate_time_ns)
-
-    def _process(self) -> None:
-        """Decide the messages whose time has come. Each ready message competes with every queued message chained
-        to it within their windows; only the ready ones are decided now (an unready one's rivals may still be on
-        their way: it stays queued, and meets the decided ones as rivals later). Own fixes first, in order."""
-        while self._own and self._own_ready(self._own[0]):
-            self._apply_own(self._own.pop(0))
-        while True:
-            ready = next((p for p in self._pending if self._ready(p)), None)
-            if ready is None:
-                return
-            group = self._closure(ready)
-            unsettled = {id(p) for p in group if not self._ready(p)}
-            for p in group:
-                if id(p) not in unsettled:
-                    self._pending.remove(p)
-            self._decide(group, unsettled)
-
-    def _predict(self, t_ns: int) -> ReckonedState | None:
-        st = self._reckoner.state_at(t_ns)
-        if st is not None:
-            return st
-        cur = self._reckoner.state()
-        if cur is None:
-            return None
-        dt_s = (t_ns - cur.t_ns) * 1e-9
-        if abs(dt_s) > self.config.association.max_extrapolation_s:
-            return None
-        return _extrapolate(cur, dt_s)
-
-    def _candidate(self, msg: CalibrationMessage, fix: LoopFix, predicted: ReckonedState | None) -> Candidate:
-        lane = self.index.lane(msg.lane_id)
-        others = tuple(
-            (la.centre_offset_m - la.width_m / 2 - lane.centre_offset_m, la.centre_offset_m + la.width_m / 2
-             - lane.centre_offset_m)
-            for la in self.index.lanes_at(msg.section_id, msg.zone.start_s_m) if la.id != lane.id
-        )
-        return Candidate(msg, fix, predicted, lane.width_m, others)
-
-    def _decide(self, group: list[_Pending], unsettled: set[int]) -> None:
-        cfg = self.config
-        acquiring = not self._reckoner.initialised
-        cands: list[Candidate] = []
-        for p in group:
-            predicted = self._predict(p.msg.actuate_time_ns)
-            speed = None if predicted is None else abs(predicted.speed_mps)
-            fix = build_fix(self.index, p.msg, self.geometry, speed_mps=speed, config=cfg.fixes)
-            if predicted is not None and abs(predicted.yaw_rate_rps) > cfg.turning_yaw_rate_rps:
-                # still turning at the loop (e.g. just out of an intersection): the fix's "parallel to the lane"
-                # assumption does not hold, its heading says little
-                fix = replace(fix, sigma_heading_rad=max(fix.sigma_heading_rad, cfg.turning_heading_sigma_rad))
-            cands.append(self._candidate(p.msg, fix, predicted))
-        gates = [gate(c, self.geometry, cfg.association, acquiring=acquiring) for c in cands]
-        recent = self._recent
-        while recent and recent[0][0] < self._now_ns - _RECENT_NS:
-            recent.popleft()
-        decisions = decide(gates)
-        for k, (p, g) in enumerate(zip(group, gates, strict=True)):
-            if decisions[k][0] is Decision.ACCEPTED and p.capped:
-                decisions[k] = (Decision.AMBIGUOUS, "rival_window_too_long")
-                continue
-            t_p = p.msg.actuate_time_ns
-            # the same rule as decide(): a strong candidate competes with strong ones, a weak one with any in the gate
-            if decisions[k][0] is Decision.ACCEPTED and any(
-                    abs(t_p - t_r) <= max(p.window_ns, w_r) and (strong or not g.strong)
-                    for _, t_r, w_r, strong in recent):
-                decisions[k] = (Decision.AMBIGUOUS, "rival_decided_before")
-        for p, g in zip(group, gates, strict=True):
-            if g.in_gate and id(p) not in unsettled:
-                recent.append((self._now_ns, p.msg.actuate_time_ns, p.window_ns, g.strong))
-        for p, cand, g, (decision, reason) in zip(group, cands, gates, decisions, strict=True):
-            if id(p) in unsettled:  # decided later, with what is known then
-                continue
-            if decision is not Decision.ACCEPTED:
-                self._finish(p.msg, p.received_at_ns, decision, reason, gate_result=g)
-                continue
-            if cand.msg.actuate_time_ns <= self._last_fix_ns:
-                self._finish(p.msg, p.received_at_ns, Decision.REJECTED, "older_than_last_fix", gate_result=g)
-                continue
-            result = self._reckoner.apply_fix(cand.fix)
-            if not result.applied:
-                self.counters["fixes_rejected_by_reckoner"] += 1
-                self._finish(p.msg, p.received_at_ns, Decision.REJECTED, f"reckoner_{result.status.value}",
-                             gate_result=g, fix_result=result)
-                continue
-            odometer = cand.predicted.distance_m if cand.predicted is not None else 0.0
-            self._applied(cand.msg.rsu_id, cand.msg.loop_id, cand.msg.actuate_time_ns, cand.msg.section_id,
-                          cand.msg.zone.start_s_m, cand.msg.lane_id, odometer)
-            self._finish(p.msg, p.received_at_ns, Decision.ACCEPTED, reason, gate_result=g, fix_result=result)
 
     # -- output --------------------------------------------------------------------------------------------------
     def report(self, t_ns: int) -> PositionReport:
@@ -575,7 +303,7 @@ class Tracker:
         if st is None:
             return PositionReport(status=PositionStatus.ACQUIRING, flags=tuple(flags), **base)
         dt_s = (t_ns - st.t_ns) * 1e-9
-        st = _extrapolate(st, min(max(dt_s, 0.0), cfg.stale_after_s))
+        st = extrapolate(st, min(max(dt_s, 0.0), cfg.stale_after_s))
         speed = abs(st.speed_mps)
         motion = {"speed_mps": min(speed, 200.0), "yaw_rate_rps": min(max(st.yaw_rate_rps, -100.0), 100.0)}
         if st.speed_mps < 0.0:
@@ -631,7 +359,7 @@ class Tracker:
             sigma_along_m=sig_along,
             sigma_across_m=sig_across,
             error_ellipse=_ellipse(cov),
-            lane_confidence=m.lane_confidence,
+            lane_confidence=None if m.lane_confidence is None else min(max(m.lane_confidence, 0.0), 1.0),
             provenance=prov,
             flags=tuple(flags),
             **base,

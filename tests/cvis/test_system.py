@@ -136,9 +136,6 @@ def test_no_obu_accepts_another_cars_crossing(outcome: Outcome) -> None:
     assert [c[0] for c in assoc["w0"].correct] == ["lp_w_link_1", "lp_w_west_1"]
 
 
-@pytest.mark.xfail(strict=True, reason="OBU tracker: after one fix sigma_along grows ~2 % of the distance (the "
-                   "prior speed-scale sigma), so 300 m on the car 1 s ahead is inside the gate: both platoon cars' "
-                   "e_drop crossings are ambiguous (missed, never wrong); reported to the lead")
 def test_the_platoon_at_one_second_headway_takes_its_second_crossings(outcome: Outcome) -> None:
     for vid in ("p0", "p1"):
         assert [c[0] for c in outcome.score.association[vid].correct] == [

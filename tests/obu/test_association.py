@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 
@@ -11,11 +12,17 @@ from obu.association import (
     AssociationConfig,
     Candidate,
     Decision,
+    OdometryCheck,
     decide,
     gate,
     group_window_ns,
+    odometry_reason,
+    odometry_scale_error,
+    odometry_tolerance_m,
+    odometry_width_m,
     rival_window_s,
 )
+from obu.association_paths import loop_paths
 from obu.fixes import build_fix
 from obu.profile import builtin_profile_path, load_profile
 from obu.reckoning.types import ReckonedState
@@ -125,9 +132,107 @@ def test_acquiring_rules() -> None:
 
 def test_group_window_widens_with_the_along_uncertainty() -> None:
     assert group_window_ns(CFG, _state(0.0, 0.0, 0.1), GEOMETRY) == round(CFG.group_window_s * 1e9)
-    wide = group_window_ns(CFG, _state(0.0, 0.0, 3.0), GEOMETRY)  # sqrt(13.8) * 3 m / 12 m/s = 0.93 s
-    assert wide == pytest.approx(math.sqrt(CFG.gate_chi2) * 3.0 / 12.0 * 1e9, rel=0.01)
+    # two crossings both inside the gate can be the gate's whole width apart: 2 sqrt(13.8) * 3 m / 12 m/s = 1.86 s
+    wide = group_window_ns(CFG, _state(0.0, 0.0, 3.0), GEOMETRY)
+    assert wide == pytest.approx(2.0 * math.sqrt(CFG.gate_chi2) * 3.0 / 12.0 * 1e9, rel=0.01)
     capped = group_window_ns(CFG, _state(0.0, 0.0, 100.0), GEOMETRY)
     assert capped == round(CFG.max_rival_window_s * 1e9)
     assert rival_window_s(CFG, _state(0.0, 0.0, 100.0), GEOMETRY) > CFG.max_rival_window_s
     assert math.isclose(group_window_ns(CFG, None, GEOMETRY), CFG.group_window_s * 1e9)
+
+
+# --- heading and odometry-time signature ------------------------------------------------------------------------------
+
+PATHS = loop_paths(INDEX, "lp_e_link_1", 2000.0)
+E_LINK_TO_E_DROP_M = 316.6  # lp_e_link_k -> lp_e_drop_k entry edges: 271.6 m of e_link, I2, 5 m of e_drop
+
+
+def _heading_state(bumper_x: float, bumper_y: float, heading_rad: float, sigma_m: float) -> ReckonedState:
+    v = sigma_m**2
+    return ReckonedState(T_NS, bumper_x - LEVER * math.cos(heading_rad), bumper_y - LEVER * math.sin(heading_rad),
+                         heading_rad, 12.0, 0.0, 100.0, (v, 0.0, 0.0, 0.0, v, 0.0, 0.0, 0.0, 1e-4))
+
+
+def _odo(loop_id: str, travelled_m: float, scale_error: float = 0.03) -> OdometryCheck:
+    return OdometryCheck("lp_e_link_1", travelled_m, PATHS.to(loop_id), scale_error)
+
+
+def test_a_loop_of_the_opposite_direction_is_never_taken() -> None:
+    # lost across the road (30 m sigma) and heading east: the westbound lp_w_link_1 is inside the position gate
+    east = _heading_state(291.6, 5.25, 0.0, 30.0)
+    r = gate(_cand("lp_w_link_1", east), GEOMETRY, CFG, acquiring=False)
+    assert r.chi2 < CFG.gate_chi2 and not r.plausible and not r.in_gate and r.reason == "wrong_heading"
+    west = _heading_state(291.6, 5.25, math.pi - 0.3, 30.0)  # 17 deg off the lane: a lane change, a turn
+    assert gate(_cand("lp_w_link_1", west), GEOMETRY, CFG, acquiring=False).in_gate
+    # ... unless the heading itself is unknown
+    lost = ReckonedState(T_NS, 291.6 - LEVER, 5.25, 0.0, 12.0, 0.0, 100.0, (900.0, 0.0, 0.0, 0.0, 900.0, 0.0, 0.0,
+                                                                          0.0, 1.0))
+    assert gate(_cand("lp_w_link_1", lost), GEOMETRY, CFG, acquiring=False).reason != "wrong_heading"
+
+
+def test_loop_paths_give_the_database_distance() -> None:
+    for k in range(3):
+        (path,) = PATHS.to(f"lp_e_drop_{k}")
+        assert path.lo_m == pytest.approx(E_LINK_TO_E_DROP_M, abs=0.05) and path.hi_m == pytest.approx(path.lo_m)
+        assert path.turn_rad == pytest.approx(0.0, abs=1e-6)
+    assert PATHS.to("lp_e_link_2") == () and PATHS.to("lp_w_west_1") == ()  # the same row; the other direction
+
+
+def test_the_odometry_signature_rejects_the_car_one_headway_ahead_or_behind() -> None:
+    # 1 % scale error on the way: passes; 12.5 m (1 s at 12.5 m/s) more or less than that: a 4 % scale error
+    travelled = E_LINK_TO_E_DROP_M * 1.01
+    assert odometry_reason(_odo("lp_e_drop_1", travelled), CFG) is None
+    assert odometry_reason(_odo("lp_e_drop_1", travelled + 12.5), CFG) == "odometry_mismatch"
+    assert odometry_reason(_odo("lp_e_drop_1", E_LINK_TO_E_DROP_M * 0.99 - 12.5), CFG) == "odometry_mismatch"
+    assert odometry_reason(_odo("lp_e_drop_2", travelled), CFG) is None  # a lane change on the way
+    assert odometry_reason(_odo("lp_e_link_2", 3.0), CFG) == "not_downstream"  # its own row
+    # the tolerance: 3 % of the distance + 1.5 m, more after a turn (the right turn into s2_out: ~pi/2)
+    (turn,) = PATHS.to("lp_s2_out_0")
+    assert turn.turn_rad == pytest.approx(math.pi / 2, abs=0.1)
+    assert odometry_tolerance_m(CFG, turn, 0.03) == pytest.approx(0.03 * turn.hi_m + 1.5 + turn.turn_rad, rel=1e-9)
+
+
+def test_the_signature_leaves_one_of_two_crossings_inside_the_position_gate() -> None:
+    """Unlearned scale: ~6 m along sigma after 316 m, so the crossing of the car 1 s behind (12.5 m) is inside the
+    position gate too; the odometer says which one is this vehicle's."""
+    def along_6m(bumper_x: float) -> ReckonedState:  # heading east: 6 m along, 0.3 m across
+        return ReckonedState(T_NS, bumper_x - LEVER, -5.25, 0.0, 12.0, 0.0, 100.0,
+                             (36.0, 0.0, 0.0, 0.0, 0.09, 0.0, 0.0, 0.0, 1e-6))
+
+    st = along_6m(341.6 + 0.06 + 1.0)
+    own_msg, behind_msg = _msg("lp_e_drop_1"), _msg("lp_e_drop_1", T_NS + 1_000_000_000)
+    fix = build_fix(INDEX, own_msg, GEOMETRY, speed_mps=12.0)
+    lane = INDEX.lane("e_drop_1")
+    behind_st = along_6m(341.6 + 0.06 + 13.5)
+    plain = [gate(Candidate(own_msg, fix, st, lane.width_m), GEOMETRY, CFG, acquiring=False),
+             gate(Candidate(behind_msg, replace(fix, t_ns=behind_msg.actuate_time_ns), behind_st, lane.width_m),
+                  GEOMETRY, CFG, acquiring=False)]
+    assert all(g.in_gate for g in plain)
+    assert [d for d, _ in decide(plain)] == [Decision.AMBIGUOUS, Decision.AMBIGUOUS]
+    travelled = E_LINK_TO_E_DROP_M + 1.0
+    signed = [gate(Candidate(own_msg, fix, st, lane.width_m, (), _odo("lp_e_drop_1", travelled)), GEOMETRY, CFG,
+                   acquiring=False),
+              gate(Candidate(behind_msg, replace(fix, t_ns=behind_msg.actuate_time_ns), behind_st, lane.width_m, (),
+                             _odo("lp_e_drop_1", travelled + 12.5)), GEOMETRY, CFG, acquiring=False)]
+    assert decide(signed) == [(Decision.ACCEPTED, "in_gate"), (Decision.REJECTED, "odometry_mismatch")]
+
+
+def test_the_scale_error_bound_follows_the_learned_scale() -> None:
+    assert odometry_scale_error(CFG, 0.0) == CFG.odometry_scale_error_max  # unknown
+    assert odometry_scale_error(CFG, math.nan) == CFG.odometry_scale_error_max
+    assert odometry_scale_error(CFG, 0.02) == CFG.odometry_scale_error_max  # the prior: 4 sigma is 8 %, clipped
+    assert odometry_scale_error(CFG, 0.002) == pytest.approx(4 * 0.002)  # learned on an earlier trip
+    assert odometry_scale_error(CFG, 1e-5) == CFG.odometry_scale_error_min
+
+
+def test_the_rival_window_narrows_to_the_signature() -> None:
+    st = _state(0.0, 0.0, 6.0)  # 12 m/s
+    gauss_s = rival_window_s(CFG, st, GEOMETRY)
+    assert gauss_s == pytest.approx(2.0 * math.sqrt(CFG.gate_chi2) * 6.0 / 12.0, rel=0.01)
+    check = _odo("lp_e_drop_1", 300.0)
+    width = odometry_width_m(check, CFG)
+    assert width == pytest.approx(2.0 * (0.03 * E_LINK_TO_E_DROP_M + 1.5), abs=0.01)
+    assert rival_window_s(CFG, st, GEOMETRY, check) == pytest.approx(width / 12.0)
+    assert rival_window_s(CFG, st, GEOMETRY, _odo("lp_e_link_2", 3.0)) == CFG.group_window_s  # rejected anyway
+    learned = _odo("lp_e_drop_1", 300.0, scale_error=0.004)
+    assert rival_window_s(CFG, st, GEOMETRY, learned) < rival_window_s(CFG, st, GEOMETRY, check)
