@@ -87,6 +87,22 @@ def replay(
         typer.echo("  decisions: " + ", ".join(f"{k} {v}" for k, v in reasons), err=True)
 
 
+def _pose_overrides(text: str | None) -> dict[str, float]:
+    """``--start-pose X,Y,HEADING_DEG`` as ``[start]`` settings (``CliError`` unless it is three finite numbers)."""
+    if text is None:
+        return {}
+    import math
+
+    parts = text.split(",")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        values = []
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise CliError(f"--start-pose {text!r}: expected X,Y,HEADING_DEG (three numbers: m, m, deg)")
+    return {"x_m": values[0], "y_m": values[1], "heading_deg": values[2]}
+
+
 @app.command("run")
 def run(
     config: Annotated[Path | None, typer.Option("--config", "-c", help="settings TOML (see obu/examples)")] = None,
@@ -113,6 +129,12 @@ def run(
                            ] = None,
     start_section: Annotated[str | None, typer.Option("--start-section", help="section of the first loop")] = None,
     start_lane: Annotated[str | None, typer.Option("--start-lane", help="lane of the first loop")] = None,
+    start_s: Annotated[float | None, typer.Option(
+        "--start-s", help="start pose on --start-lane: front bumper this far along --start-section, m")] = None,
+    start_pose: Annotated[str | None, typer.Option(
+        "--start-pose", metavar="X,Y,HEADING_DEG",
+        help="start pose of the front bumper in the database's local frame (m, m, deg counter-clockwise from "
+             "east), e.g. where the car was parked")] = None,
     depth: Annotated[int | None, typer.Option("--subscription-depth", help="connections followed downstream")
                      ] = None,
     state_file: Annotated[Path | None, typer.Option("--state-file", help="learned-parameter file (JSON)")] = None,
@@ -143,7 +165,7 @@ def run(
         "can": {"interface": interface, "channel": channel, "bitrate": bitrate, "log_file": can_log,
                 "replay": replay, "epoch_ns": epoch_ns, "lead_s": lead_s, "file_t0_ns": file_t0_ns,
                 "exit_at_end": exit_at_end},
-        "start": {"section_id": start_section, "lane_id": start_lane},
+        "start": {"section_id": start_section, "lane_id": start_lane, "s_m": start_s, **_pose_overrides(start_pose)},
         "subscriptions": {"depth": depth},
         "state": {"path": state_file},
     }

@@ -121,3 +121,36 @@ def test_start_poses_are_checked_against_the_database_and_the_method(tmp_path: P
         load_settings(_settings(tmp_path, 'x_m = 1.0\ny_m = 2.0\nheading_deg = 0.0\n', 'method = "paper"\n'))
     with pytest.raises(ValidationError):
         StartHint(x_m=1.0, y_m=2.0, heading_deg=0.0, acquire="first")
+
+
+# --- the start pose on the command line (`cvis obu run --start-pose / --start-s`) -----------------------------------
+
+
+@pytest.mark.parametrize("flags, expect", [
+    (["--start-pose", "1,2"], "error: --start-pose '1,2': expected X,Y,HEADING_DEG"),
+    (["--start-pose", "1,2,nan"], "error: --start-pose '1,2,nan': expected X,Y,HEADING_DEG"),
+    (["--start-pose", "a,b,c"], "error: --start-pose 'a,b,c': expected X,Y,HEADING_DEG"),
+    (["--start-s", "10", "--start-section", "e_link"], "start.s_m (a pose on a lane) needs start.section_id and "
+                                                         "start.lane_id"),
+    (["--start-pose", "1,2,3", "--start-s", "10", "--start-section", "e_link", "--start-lane", "e_link_1"],
+     "either as x_m/y_m/heading_deg or as a lane's s_m, not both"),
+])
+def test_start_pose_flags_are_checked(tmp_path: Path, capsys: pytest.CaptureFixture[str], flags: list[str],
+                                      expect: str) -> None:
+    from cvis.cli import main as cvis_main
+
+    config = tmp_path / "obu.toml"
+    config.write_text('vehicle_id = "car0"\n[can]\ninterface = "virtual"\n')
+    assert cvis_main(["obu", "run", "--config", str(config), *flags]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and expect in err, err
+
+
+def test_start_pose_flag_becomes_the_start_settings(tmp_path: Path) -> None:
+    from obu.cli import _pose_overrides
+
+    config = tmp_path / "obu.toml"
+    config.write_text('vehicle_id = "car0"\n[can]\ninterface = "virtual"\n')
+    s = load_settings(config, {"start": {"section_id": "e_link", **_pose_overrides("12.5,-3,90")}})
+    assert (s.start.x_m, s.start.y_m, s.start.heading_deg) == (12.5, -3.0, 90.0)
+    assert s.start.has_pose and s.start.mode.value == "pose"
