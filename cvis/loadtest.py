@@ -1,14 +1,17 @@
 """``cvis loadtest``: many vehicles through the networked system on loopback (wiring only; the report is
-:mod:`cvis.loadtest_report`, the traffic :mod:`sim.load_scenario`).
+:mod:`cvis.loadtest_report`, the traffic :mod:`sim.load_scenario`, the OBU workers :mod:`cvis.loadtest_worker`,
+sweeps :mod:`cvis.loadtest_sweep`).
 
-:func:`run_loadtest` simulates the load scenario, writes its sim run directory, then runs :class:`LoadSystem`: the
-router and RSU daemons of :class:`cvis.system.System`, and the OBUs hosted in **worker processes** started with
-multiprocessing's ``spawn`` context, up to ``obus_per_worker`` :class:`obu.daemon.ObuDaemon` instances per worker
-on one zenoh client session, each with its own CAN log replayed through python-can onto its own ``virtual``
-channel (one replay thread per OBU, :mod:`obu.can_feed`), stepped in turn by the worker's main loop. The collector
-(in this process) records every stream. Progress is reported every ``tick_s``; the run stops by itself at the end of
-the simulated time. Every loop is bounded in count and time: a worker stops at ``max_runtime_s`` whatever happens,
-the run loop after ``duration_s + 30 s`` of wall time. CPU and memory of every process are sampled with psutil.
+:func:`run_loadtest` has a **world writer** (:data:`WorldWriter`, default :func:`simulated_world`: the ``load``
+scenario simulated by :func:`sim.demo_scenario.write_run`) make a sim run directory and name its road database,
+then runs :class:`LoadSystem`: the router and RSU daemons of :class:`cvis.system.System`, and the OBUs hosted in
+**worker processes** started with multiprocessing's ``spawn`` context, up to ``obus_per_worker`` per worker (default:
+spread over two workers per core), each OBU with its own CAN log replayed through python-can onto its own
+``virtual`` channel. The collector (in this process) records every stream. Progress is reported every ``tick_s``;
+the run stops by itself at the end of the simulated time. Every loop is bounded in count and time: a worker stops at
+``max_runtime_s`` whatever happens, the run loop after ``duration_s + 30 s`` of wall time. CPU and memory of every
+process are sampled with psutil; CPU is also taken over the simulated run alone (sim time 0 to the end), which is
+what the per-OBU cost (CPU seconds per simulated second per OBU) is computed from.
 
 Times: ``epoch_ns`` / receive times are UTC ns (the common clock); ``*_s`` seconds.
 """
@@ -18,171 +21,30 @@ from __future__ import annotations
 import gc
 import json
 import logging
+import math
 import multiprocessing
 import os
-import signal
-import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from multiprocessing.context import SpawnContext, SpawnProcess
 from pathlib import Path
 from typing import Any
 
 import psutil
 
 from cvis.loadtest_report import ProcessStats, build_report
+from cvis.loadtest_worker import ObuSpec, WorkerProcess, WorkerSpec
 from cvis.scoring import PositionError, RunScore
 from cvis.system import DaemonProcess, ExitInfo, System, SystemConfig, SystemRunError, load_actuations
 from protocol.status import Heartbeat
 
-__all__ = ["LoadSystem", "LoadTestConfig", "LoadTestResult", "ObuSpec", "Progress", "WorkerProcess", "WorkerSpec",
-           "run_loadtest", "worker_main", "write_json", "write_plots"]
+__all__ = ["CAN_RATE_RANGE_HZ", "LoadSystem", "LoadTestConfig", "LoadTestResult", "PreparedWorld", "Progress",
+           "WorldWriter", "default_obus_per_worker", "run_loadtest", "simulated_world", "write_json"]
 
 log = logging.getLogger(__name__)
 
-
-# --- the worker process ---------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ObuSpec:
-    """One OBU of a worker: its vehicle, CAN log, state file and start hint."""
-
-    vehicle_id: str
-    can_log: str
-    state_file: str
-    section_id: str | None = None
-    lane_id: str | None = None
-
-
-@dataclass(frozen=True)
-class WorkerSpec:
-    """What a worker runs (picklable: it crosses the spawn boundary)."""
-
-    name: str
-    endpoint: str
-    road_db: str
-    epoch_ns: int
-    report_rate_hz: float
-    obus: tuple[ObuSpec, ...]
-    log_path: str
-    max_runtime_s: float
-    verbose: bool = False
-
-
-def _say(path: str, text: str) -> None:
-    with open(path, "a", encoding="utf-8") as f:
-        f.write(text + "\n")
-
-
-def worker_main(spec: WorkerSpec) -> None:
-    """The body of a worker process: open one zenoh session, start every OBU, step them in turn until SIGTERM /
-    SIGINT or ``max_runtime_s``, close them (state files written) and the session."""
-    import zenoh
-
-    from cvis.collector import client_config
-    from cvis.net import ZenohSettings
-    from obu.daemon import ObuDaemon
-    from obu.settings import CanFeedSettings, ObuSettings, StartHint, StateSettings, load_resources
-
-    logging.basicConfig(filename=spec.log_path, level=logging.INFO if spec.verbose else logging.WARNING,
-                        format="%(asctime)s %(levelname)s %(processName)s %(name)s: %(message)s")
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    settings = [ObuSettings(
-        vehicle_id=o.vehicle_id, road_db=Path(spec.road_db), report_rate_hz=spec.report_rate_hz,
-        zenoh=ZenohSettings(mode="client", connect=[spec.endpoint]),
-        can=CanFeedSettings(log_file=Path(o.can_log), epoch_ns=spec.epoch_ns),
-        start=StartHint(section_id=o.section_id, lane_id=o.lane_id),
-        state=StateSettings(path=Path(o.state_file))) for o in spec.obus]
-    index, profile = load_resources(settings[0], where=spec.name)
-    deadline = time.monotonic() + spec.max_runtime_s
-    with zenoh.open(client_config(spec.endpoint)) as session:
-        daemons = [ObuDaemon(s, session, index, profile) for s in settings]
-        started: list[ObuDaemon] = []
-        try:
-            for d in daemons:
-                d.start()
-                started.append(d)
-            _say(spec.log_path, f"worker {spec.name} running: {len(daemons)} OBUs ({os.getpid()})")
-            while not stop.is_set() and time.monotonic() < deadline:
-                for d in daemons:
-                    d.step(0.0)
-                stop.wait(0.002)
-        finally:
-            for d in started:
-                d.close()
-    _say(spec.log_path, f"worker {spec.name} stopped")
-
-
-class WorkerProcess(DaemonProcess):
-    """A worker (:func:`worker_main`) as the :class:`~cvis.system.System` sees a daemon: spawn, ready line in its
-    log, signals, bounded stop (SIGKILL after the timeout)."""
-
-    def __init__(self, spec: WorkerSpec, ctx: SpawnContext) -> None:
-        super().__init__(spec.name, [], Path(spec.log_path), f"worker {spec.name} running")
-        self.spec = spec
-        self._ctx = ctx
-        self.process: SpawnProcess | None = None
-        self._sent_at: float | None = None
-        self._sent: int | None = None
-
-    def spawn(self) -> None:
-        if self.running:
-            raise SystemRunError(f"{self.name}: already running")
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        self._log_start = self.log_path.stat().st_size if self.log_path.exists() else 0
-        self.expected_down = False
-        self.process = self._ctx.Process(target=worker_main, args=(self.spec,), name=self.name, daemon=True)
-        self.process.start()
-        self.starts += 1
-
-    @property
-    def running(self) -> bool:
-        return self.process is not None and self.process.is_alive()
-
-    @property
-    def pid(self) -> int | None:
-        return self.process.pid if self.process is not None else None
-
-    @property
-    def exitcode(self) -> int | None:
-        return self.process.exitcode if self.process is not None else None
-
-    def is_ready(self) -> bool:
-        if self.ready_text in self.log_text():
-            return True
-        if self.process is not None and not self.process.is_alive():
-            raise SystemRunError(f"{self.name} exited with code {self.process.exitcode} before it was ready "
-                                 f"(log {self.log_path}):\n{self.tail()}")
-        return False
-
-    def send(self, sig: int) -> None:
-        self.expected_down = True
-        if self.running and self.process is not None and self.process.pid is not None:
-            os.kill(self.process.pid, sig)
-            self._sent_at = time.monotonic()
-            self._sent = sig
-
-    def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 5.0) -> ExitInfo:
-        proc = self.process
-        if proc is None:
-            return ExitInfo(self.name, None, 0.0, False, signal.Signals(sig).name)
-        if proc.is_alive() and self._sent_at is None:
-            self.send(sig)
-        t0 = self._sent_at if self._sent_at is not None else time.monotonic()
-        sent = self._sent if self._sent is not None else sig
-        proc.join(max(0.0, timeout_s - (time.monotonic() - t0)))
-        killed = proc.is_alive()
-        if killed:
-            proc.kill()
-            proc.join(10.0)
-        took_s = time.monotonic() - t0
-        self._sent_at = self._sent = None
-        self.expected_down = True
-        return ExitInfo(self.name, proc.exitcode, took_s, killed, signal.Signals(sent).name)
+CAN_RATE_RANGE_HZ = (10.0, 100.0)
+"""Accepted CAN sample rates of the sim cars (below 10 Hz every sample is a gap for the profile's 0.1 s limit)."""
 
 
 # --- the system with workers ---------------------------------------------------------------------------------------
@@ -192,12 +54,15 @@ class LoadSystem(System):
     """:class:`~cvis.system.System` with the OBUs hosted ``obus_per_worker`` to a worker process
     (:attr:`obus` is keyed by worker name; :attr:`worker_vehicles` says who runs where)."""
 
-    def __init__(self, config: SystemConfig, obus_per_worker: int, max_runtime_s: float) -> None:
+    def __init__(self, config: SystemConfig, obus_per_worker: int, max_runtime_s: float,
+                 profile_dir: Path | None = None, worker_tick_s: float = 0.02) -> None:
         if obus_per_worker < 1:
             raise SystemRunError(f"obus_per_worker must be >= 1, got {obus_per_worker}")
         super().__init__(config)
         self.obus_per_worker = obus_per_worker
         self.max_runtime_s = max_runtime_s
+        self.profile_dir = profile_dir
+        self.worker_tick_s = worker_tick_s
         self._ctx = multiprocessing.get_context("spawn")
         vids = list(self.vehicle_ids)
         self.worker_vehicles: dict[str, tuple[str, ...]] = {
@@ -213,8 +78,24 @@ class LoadSystem(System):
                 obus.append(ObuSpec(vid, str(self.run.can_log(vid)), str(self.state_dir / f"{vid}.json"),
                                     hint.section_id if hint else None, hint.lane_id if hint else None))
             spec = WorkerSpec(name, self.endpoint, str(self.road_db), self.epoch_ns, self.config.report_rate_hz,
-                              tuple(obus), str(self.log_dir / f"{name}.log"), self.max_runtime_s, self.config.verbose)
+                              tuple(obus), str(self.log_dir / f"{name}.log"), self.max_runtime_s, self.config.verbose,
+                              tick_s=self.worker_tick_s, stats_path=str(self.stats_path(name)),
+                              profile_path=str(self.profile_dir / f"{name}.prof") if self.profile_dir else None)
             out[name] = WorkerProcess(spec, self._ctx)
+        return out
+
+    def stats_path(self, worker: str) -> Path:
+        """Where a worker writes its loop statistics at the end (:mod:`cvis.loadtest_worker`)."""
+        return self.log_dir / f"{worker}.stats.json"
+
+    def loop_stats(self) -> dict[str, dict[str, Any]]:
+        """Each worker's loop statistics (empty for a worker that wrote none)."""
+        out: dict[str, dict[str, Any]] = {}
+        for name in self.worker_vehicles:
+            try:
+                out[name] = json.loads(self.stats_path(name).read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                out[name] = {}
         return out
 
     @property
@@ -255,10 +136,18 @@ class LoadSystem(System):
 # --- the run --------------------------------------------------------------------------------------------------------
 
 
+def default_obus_per_worker(vehicles: int, cores: int | None = None) -> int:
+    """Two workers per core (at least one OBU, at most 100 per worker)."""
+    n_cores = cores if cores is not None else (os.cpu_count() or 1)
+    return min(max(1, math.ceil(vehicles / (2 * n_cores))), 100)
+
+
 @dataclass(frozen=True)
 class LoadTestConfig:
     """A load test: ``vehicles`` cars for ``duration_s`` of simulated time (:func:`sim.load_scenario.load_scenario`
-    options ``headway_s``, ``seed``), ``obus_per_worker`` OBUs per worker, files under ``work_dir``."""
+    options ``headway_s``, ``seed``, ``lanes``, ``streams``; every CAN message of the sim cars at ``can_rate_hz``,
+    50: the profile's own rates), ``obus_per_worker`` OBUs per worker (None: :func:`default_obus_per_worker`),
+    position reports at ``report_rate_hz``, files under ``work_dir``."""
 
     vehicles: int
     duration_s: float
@@ -266,10 +155,59 @@ class LoadTestConfig:
     road_db: Path | None = None
     headway_s: float = 1.0
     seed: int = 0
-    obus_per_worker: int = 8
+    obus_per_worker: int | None = None
     report_rate_hz: float = 10.0
+    can_rate_hz: float = 50.0
+    lanes: tuple[int, ...] | None = None
+    streams: str = "auto"
     tick_s: float = 1.0
+    """Progress every this many seconds."""
+    worker_tick_s: float = 0.02
+    """How often a worker sends the due CAN frames and steps its OBUs (:mod:`cvis.loadtest_worker`)."""
     verbose: bool = False
+    profile_dir: Path | None = None
+    """Measurement only (``bench``): each worker profiles its loop into ``<profile_dir>/<worker>.prof``."""
+
+
+@dataclass(frozen=True)
+class PreparedWorld:
+    """What a world writer made: a sim run directory (as :func:`sim.demo_scenario.write_run` writes it) and the
+    road database it was simulated on; ``options`` go into the report's config."""
+
+    run_dir: Path
+    road_db: Path
+    description: str = ""
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+
+WorldWriter = Callable[[LoadTestConfig, Path], PreparedWorld]
+"""``(config, run_dir) -> PreparedWorld``: writes the world of a load test into ``run_dir`` (``ValueError`` when the
+world cannot host the asked traffic). :func:`simulated_world` is the default; a SUMO co-simulation is another."""
+
+
+def simulated_world(cfg: LoadTestConfig, run_dir: Path) -> PreparedWorld:
+    """The ``load`` scenario on ``cfg.road_db`` (default: the bundled corridor), simulated as fast as possible."""
+    from road_db import default_db_path
+    from road_db.formats.json import load_road_db
+    from road_db.index import RoadIndex
+    from sim.demo_scenario import write_run
+    from sim.ecu import REALISTIC
+    from sim.load_scenario import load_scenario
+
+    lo, hi = CAN_RATE_RANGE_HZ
+    if not lo <= cfg.can_rate_hz <= hi:
+        raise ValueError(f"CAN rate {cfg.can_rate_hz:g} Hz: must be in [{lo:g}, {hi:g}] Hz")
+    road_db = cfg.road_db or default_db_path()
+    index = RoadIndex.build(load_road_db(road_db))
+    sensors = REALISTIC if cfg.can_rate_hz == 50.0 else REALISTIC.model_copy(
+        update={"name": f"realistic_{cfg.can_rate_hz:g}hz", "rate_hz": cfg.can_rate_hz})
+    scenario = load_scenario(index, cfg.seed, vehicles=cfg.vehicles, duration_s=cfg.duration_s,
+                             headway_s=cfg.headway_s, lanes=list(cfg.lanes) if cfg.lanes is not None else None,
+                             streams=cfg.streams, sensors=sensors)
+    write_run(index, scenario, run_dir)
+    return PreparedWorld(run_dir, road_db, scenario.description,
+                         {"road_db_name": index.db.name, "streams": scenario.options.get("streams"),
+                          "lanes": scenario.options.get("lanes"), "groups": scenario.options.get("groups", {})})
 
 
 @dataclass(frozen=True)
@@ -299,13 +237,17 @@ class LoadTestResult:
 
 
 class _ProcSampler:
-    """Peak RSS and last CPU times of processes by name (psutil; a process that is gone keeps its last values)."""
+    """Peak RSS and CPU times of processes by name (psutil; a process that is gone keeps its last values), and the
+    CPU since :meth:`mark` (the simulated run's start)."""
 
     def __init__(self) -> None:
         self.procs: dict[str, psutil.Process] = {}
         self.cpu_s: dict[str, float] = {}
         self.rss_mb: dict[str, float] = {}
         self.first_mono: dict[str, float] = {}
+        self.mark_cpu_s: dict[str, float] = {}
+        self.mark_mono: float | None = None
+        self.last_mono: float | None = None
 
     def sample(self, pids: Mapping[str, int]) -> None:
         now = time.monotonic()
@@ -320,45 +262,52 @@ class _ProcSampler:
                 self.rss_mb[name] = max(self.rss_mb.get(name, 0.0), p.memory_info().rss / 1e6)
             except (psutil.NoSuchProcess, psutil.AccessDenied):
                 continue
+        self.last_mono = now
+
+    def mark(self) -> None:
+        """Take the CPU times sampled last as the start of the measured window."""
+        self.mark_cpu_s = dict(self.cpu_s)
+        self.mark_mono = self.last_mono
 
     def stats(self, obus: Mapping[str, int]) -> list[ProcessStats]:
         now = time.monotonic()
+        window_s = (self.last_mono - self.mark_mono) if self.mark_mono is not None and self.last_mono else 0.0
         return [ProcessStats(n, p.pid, self.cpu_s.get(n, 0.0), now - self.first_mono[n], self.rss_mb.get(n, 0.0),
-                             obus.get(n, 0)) for n, p in self.procs.items()]
+                             obus.get(n, 0), self.cpu_s.get(n, 0.0) - self.mark_cpu_s.get(n, 0.0) if n in
+                             self.mark_cpu_s else None, window_s)
+                for n, p in self.procs.items()]
 
 
 def run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] | None = None,
-                 on_message: Callable[[str], None] | None = None) -> LoadTestResult:
-    """Simulate, run, score (module docstring). :class:`SystemRunError` when a process fails; ``ValueError`` for a
-    scenario that cannot be built."""
-    from road_db import default_db_path
-    from road_db.formats.json import load_road_db
-    from road_db.index import RoadIndex
-    from sim.demo_scenario import write_run
-    from sim.load_scenario import load_scenario
-
+                 on_message: Callable[[str], None] | None = None,
+                 world: WorldWriter = simulated_world) -> LoadTestResult:
+    """Write the world, run, score (module docstring). :class:`SystemRunError` when a process fails;
+    ``ValueError`` for a world that cannot be built."""
     say = on_message or (lambda _m: None)
-    road_db = cfg.road_db or default_db_path()
-    index = RoadIndex.build(load_road_db(road_db))
-    scenario = load_scenario(index, cfg.seed, vehicles=cfg.vehicles, duration_s=cfg.duration_s,
-                             headway_s=cfg.headway_s)
     run_dir = cfg.work_dir / "run"
     t_sim = time.monotonic()
-    write_run(index, scenario, run_dir)
+    prepared = world(cfg, run_dir)
     say(f"simulated {cfg.vehicles} vehicles for {cfg.duration_s:g} s in {time.monotonic() - t_sim:.1f} s: {run_dir}")
     from cvis.sim_run import start_hints
+    from road_db.formats.json import load_road_db
+    from road_db.index import RoadIndex
 
-    hinted = tuple(v for v in start_hints(run_dir, index))
+    index = RoadIndex.build(load_road_db(prepared.road_db))
+    hinted = tuple(v for v in start_hints(prepared.run_dir, index))
     if len(hinted) < cfg.vehicles:
         say(f"{cfg.vehicles - len(hinted)} vehicles cross no loop within the run: left out")
-    n_workers = -(-len(hinted) // cfg.obus_per_worker)
+    if not hinted:
+        raise ValueError("no vehicle crosses a loop within the run: nothing to load-test")
+    per_worker = cfg.obus_per_worker or default_obus_per_worker(len(hinted))
+    n_workers = -(-len(hinted) // per_worker)
     lead_s = 4.0 + 1.0 * n_workers + 0.05 * len(hinted)
     max_runtime_s = lead_s + cfg.duration_s + 60.0
-    system = LoadSystem(SystemConfig(run_dir=run_dir, road_db=road_db, vehicle_ids=hinted, lead_s=lead_s,
-                                     report_rate_hz=cfg.report_rate_hz, log_dir=cfg.work_dir / "logs",
+    system = LoadSystem(SystemConfig(run_dir=prepared.run_dir, road_db=prepared.road_db, vehicle_ids=hinted,
+                                     lead_s=lead_s, report_rate_hz=cfg.report_rate_hz, log_dir=cfg.work_dir / "logs",
                                      start_timeout_s=30.0 + 2.0 * n_workers, verbose=cfg.verbose),
-                        cfg.obus_per_worker, max_runtime_s)
+                        per_worker, max_runtime_s, cfg.profile_dir, cfg.worker_tick_s)
     sampler = _ProcSampler()
+    marked = False
     try:
         system.start(say)
         sampler.sample(system.pids())
@@ -372,9 +321,12 @@ def run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] | 
             now_s = system.sim_s()
             if now_s >= end_s or time.monotonic() > wall_deadline:
                 break
-            system.wait_sim(min(max(now_s, 0.0) + cfg.tick_s, end_s))
+            system.wait_sim(min(max(now_s, 0.0) + cfg.tick_s, end_s) if now_s >= 0.0 else 0.0)
             gc.freeze()  # the collector keeps every report: spare them the full collections (pauses of 100s of ms)
             sampler.sample(system.pids())
+            if not marked and system.sim_s() >= 0.0:
+                sampler.mark()
+                marked = True
             t = time.monotonic()
             n = len(col.reports)
             if on_progress is not None:
@@ -382,9 +334,9 @@ def run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] | 
                                      len(col.calibrations), sum(1 for r in col.latest.values()
                                                                 if r.status.value == "tracking")))
             last_n, last_t = n, t
-        final = system.query_all_status()
         sampler.sample(system.pids())
         procs = sampler.stats({w.name: len(system.worker_vehicles[w.name]) for w in system.workers})
+        final = system.query_all_status()
         exits = system.shutdown()
         score = system.score(final)
     finally:
@@ -396,50 +348,18 @@ def run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] | 
         key = (c.message.loop_id, c.message.actuate_time_ns)
         first[key] = min(first.get(key, c.received_ns), c.received_ns)
     config = {"vehicles": cfg.vehicles, "obus": len(hinted), "duration_s": cfg.duration_s,
-              "headway_s": cfg.headway_s, "seed": cfg.seed, "obus_per_worker": cfg.obus_per_worker,
-              "workers": n_workers, "rsus": len(system.rsus), "report_rate_hz": cfg.report_rate_hz,
-              "groups": scenario.options.get("groups", {}), "run_dir": str(run_dir)}
-    report = build_report(config=config, score=score, actuations=load_actuations(run_dir),
+              "headway_s": cfg.headway_s, "seed": cfg.seed, "obus_per_worker": per_worker, "workers": n_workers,
+              "rsus": len(system.rsus), "report_rate_hz": cfg.report_rate_hz, "can_rate_hz": cfg.can_rate_hz,
+              "worker_tick_s": cfg.worker_tick_s,
+              "road_db": str(prepared.road_db), **dict(prepared.options), "run_dir": str(prepared.run_dir)}
+    report = build_report(config=config, score=score, actuations=load_actuations(prepared.run_dir),
                           calibrations_received=calib,
                           reports=[(r.received_ns, r.report.t_ns, r.report.vehicle_id) for r in col.reports],
-                          final_status=final, processes=procs, offset_ns=system.offset_ns)
+                          final_status=final, processes=procs, offset_ns=system.offset_ns,
+                          worker_loops=system.loop_stats())
     return LoadTestResult(report, score, [(t - k[1]) / 1e6 for k, t in first.items()], exits)
 
 
 def write_json(report: Mapping[str, Any], path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report, indent=2, sort_keys=False) + "\n", encoding="utf-8")
-
-
-def write_plots(result: LoadTestResult, out_dir: Path) -> list[Path]:
-    """PNGs: lane correct % and along/across p95 vs distance since calibration; calibration latency histogram."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    rows = [r for r in result.report["by_distance"] if r["n"]]
-    mids = [(r["from_m"] + (r["to_m"] if r["to_m"] is not None else r["from_m"] + 100.0)) / 2 for r in rows]
-    paths = []
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-    ax1.plot(mids, [r["lane_correct_pct"] for r in rows], "o-")
-    ax1.set_ylabel("lane correct %")
-    ax2.plot(mids, [r["along"]["p95_m"] for r in rows], "o-", label="along p95")
-    ax2.plot(mids, [r["across"]["p95_m"] for r in rows], "s-", label="across p95")
-    ax2.set_xlabel("distance since calibration (m)")
-    ax2.set_ylabel("error (m)")
-    ax2.legend()
-    fig.tight_layout()
-    paths.append(out_dir / "accuracy_vs_distance.png")
-    fig.savefig(paths[-1])
-    plt.close(fig)
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.hist(result.calibration_latencies_ms or [0.0], bins=40)
-    ax.set_xlabel("actuation -> collector latency (ms)")
-    ax.set_ylabel("calibrations")
-    fig.tight_layout()
-    paths.append(out_dir / "calibration_latency.png")
-    fig.savefig(paths[-1])
-    plt.close(fig)
-    return paths

@@ -5,6 +5,7 @@ is a typer app holding only it, for ``cvis.cli.run(app, argv)``). The wiring is 
 from __future__ import annotations
 
 import math
+import sys
 import tempfile
 from pathlib import Path
 from typing import Annotated, Any
@@ -15,11 +16,21 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from cvis.errors import CliError
-from cvis.loadtest import LoadTestConfig, LoadTestResult, run_loadtest, write_json, write_plots
+from cvis.loadtest import CAN_RATE_RANGE_HZ, LoadTestConfig, LoadTestResult, run_loadtest, write_json
 from cvis.loadtest import Progress as LoadProgress
+from cvis.loadtest_plots import write_plots, write_sweep_plots
+from cvis.loadtest_report import REAL_TIME_CRITERIA
+from cvis.loadtest_sweep import parse_sizes, run_sweep
 from cvis.sim_run import SystemRunError
 
-__all__ = ["app", "loadtest", "report_table"]
+__all__ = ["HOLDS_REAL_TIME", "app", "loadtest", "parse_lanes", "report_table", "sweep_table"]
+
+_C = REAL_TIME_CRITERIA
+HOLDS_REAL_TIME = (
+    f"A run holds real time when its real-time factor (simulated s per wall s) is >= "
+    f"{_C['real_time_factor_min']:g}, the position report lag (CAN time to the collector) p99 is <= "
+    f"{_C['report_lag_p99_max_ms']:g} ms, at most {_C['late_frames_max_pct']:g} % of the CAN frames are sent more than "
+    f"{_C['late_after_ms']:g} ms late (a worker falling behind) and no OBU queue overflows.")
 
 app = typer.Typer(add_completion=False, no_args_is_help=False)
 
@@ -63,39 +74,111 @@ def report_table(report: dict[str, Any]) -> Table:
         t.add_row(f"{name}{' (' + str(p['obus']) + ' OBUs)' if p['obus'] else ''}: CPU, RSS",
                   f"{_f(p['cpu_pct'], ' %', 1)}, {_f(p['rss_max_mb'], ' MB', 0)}")
     rt = report["realtime"]
+    t.add_row("OBU cost: CPU ms per simulated s per OBU (workers)", _f(rt["obu_cpu_ms_per_sim_s"], " ms", 2))
+    t.add_row("CPU cores used by all processes during the run", _f(rt["cpu_cores_used"], "", 2))
     t.add_row("real-time factor (sim s / wall s)", _f(rt["real_time_factor"], "", 3))
-    t.add_row("kept up (report lag p99, late CAN frames)",
-              f"{'yes' if rt['kept_up'] else 'NO'} ({_f(rt['report_lag_p99_ms'], ' ms', 1)}, "
-              f"{rt['can_frames_late']} of {rt['can_frames_sent']}, max {_f(rt['can_late_max_ms'], ' ms', 1)})")
+    t.add_row("holds real time (report lag p99, CAN frames > 50 ms late, worker overruns)",
+              f"{'yes' if rt['holds_real_time'] else 'NO'} ({_f(rt['report_lag_p99_ms'], ' ms', 1)}, "
+              f"{rt['can_frames_late']} of {rt['can_frames_sent']}, max {_f(rt['can_late_max_ms'], ' ms', 1)}, "
+              f"{rt['worker_overruns']} of {rt['worker_turns']} turns)")
     return t
+
+
+def sweep_table(sweep: dict[str, Any]) -> Table:
+    """The terminal summary of a sweep (:func:`cvis.loadtest_sweep.run_sweep`)."""
+    t = Table(title=f"cvis loadtest --sweep: largest N that held real time: {sweep['largest_real_time'] or 'none'}")
+    for col in ("N", "OBUs", "workers", "RTF", "lag p99 ms", "late %", "CPU ms/s/OBU", "cores", "lost", "wrong",
+                "missed %", "lane %", "cal p99 ms", "real time"):
+        t.add_column(col, justify="right")
+    for r in sweep["rows"]:
+        if r["obus"] is None:
+            t.add_row(str(r["vehicles"]), "-", "-", "-", "-", "-", "-", "-", "-", "-", "-", "-", "-",
+                      f"error: {str(r['error'])[:60]}")
+            continue
+        t.add_row(str(r["vehicles"]), str(r["obus"]), str(r["workers"]), _f(r["real_time_factor"], "", 3),
+                  _f(r["report_lag_p99_ms"], "", 1), _f(r["can_late_pct"], "", 3), _f(r["obu_cpu_ms_per_sim_s"]),
+                  _f(r["cpu_cores_used"]), str(r["lost"]), str(r["wrong"]), _f(r["missed_pct"], "", 1),
+                  _f(r["lane_correct_pct"]), _f(r["calibration_latency_p99_ms"], "", 1),
+                  "yes" if r["holds_real_time"] else "NO")
+    return t
+
+
+def parse_lanes(text: str) -> tuple[int, ...]:
+    """``"0,1"`` -> ``(0, 1)``: the lane indices (0 = rightmost) cars depart in. ``CliError`` naming a bad item."""
+    out = []
+    for item in (t.strip() for t in text.split(",")):
+        if not item.isdigit() or int(item) > 15:
+            raise CliError(f"--lanes: {item!r} is not a lane index (0 = rightmost, at most 15); e.g. --lanes 0,1")
+        out.append(int(item))
+    return tuple(sorted(set(out)))
 
 
 @app.command("loadtest")
 def loadtest(
-    vehicles: Annotated[int, typer.Option("--vehicles", "-n", min=1, max=5000, help="simulated vehicles")] = 20,
-    duration: Annotated[float, typer.Option("--duration", min=10.0, max=3600.0, help="simulated seconds")] = 60.0,
-    road_db: Annotated[Path | None, typer.Option("--road-db", help="road database (default: the bundled "
-                                                 "corridor, which the load scenario is written for)")] = None,
-    headway_s: Annotated[float, typer.Option("--headway-s", help="platoon headway, s (front to front)")] = 1.0,
+    vehicles: Annotated[int | None, typer.Option("--vehicles", "-n", help="simulated vehicles [default: 20]")] = None,
+    duration: Annotated[float, typer.Option("--duration", help="simulated seconds, in [10, 3600]")] = 60.0,
+    road_db: Annotated[Path | None, typer.Option("--road-db", help="road database (default: the bundled corridor; "
+                                                 "any valid database hosts the scenario's topology streams)")] = None,
+    headway_s: Annotated[float, typer.Option("--headway-s", help="platoon headway, s (front to front), "
+                                             "in [0.8, 4]")] = 1.0,
+    lanes: Annotated[str | None, typer.Option("--lanes", help="lane indices cars depart in, e.g. 0,1 "
+                                              "(0 = rightmost; default: every lane)")] = None,
+    rate_hz: Annotated[float, typer.Option("--rate-hz", help="CAN sample rate of the sim cars, Hz, in "
+                                           f"[{CAN_RATE_RANGE_HZ[0]:g}, {CAN_RATE_RANGE_HZ[1]:g}] (50: the "
+                                           "profile's own rates, vehicle speed 25 Hz; otherwise every "
+                                           "message at this rate)")] = 50.0,
+    report_rate_hz: Annotated[float, typer.Option("--report-rate-hz", help="position report rate of the OBUs, Hz, "
+                                                  "in [0.1, 50]")] = 10.0,
     seed: Annotated[int, typer.Option("--seed", help="scenario seed")] = 0,
-    obus_per_worker: Annotated[int, typer.Option("--obus-per-worker", min=1, max=500,
-                                                 help="OBUs hosted by one worker process")] = 8,
-    rate_hz: Annotated[float, typer.Option("--rate-hz", min=0.1, max=50.0, help="position report rate")] = 10.0,
-    out: Annotated[Path | None, typer.Option("--out", help="write the report as JSON here")] = None,
+    obus_per_worker: Annotated[int | None, typer.Option("--obus-per-worker", help="OBUs hosted by one worker "
+                                                        "process, in [1, 500] (default: two workers per core)")] = None,
+    streams: Annotated[str, typer.Option("--streams", help="auto | corridor | topology: the load scenario's "
+                                         "streams (auto: the corridor's on the bundled corridor)")] = "auto",
+    sweep: Annotated[str | None, typer.Option("--sweep", help="run these sizes in sequence, e.g. 10,50,100,200 "
+                                              "(one run each; one JSON, a table, sweep.png with --plot) and report "
+                                              "the largest that held real time. " + HOLDS_REAL_TIME)] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="write the report (or the sweep) as JSON here")] = None,
     plot: Annotated[Path | None, typer.Option("--plot", help="write PNG plots into this directory")] = None,
     work_dir: Annotated[Path | None, typer.Option("--work-dir", help="keep the sim run and the logs here "
                                                   "(default: a temporary directory, removed)")] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="daemons log at INFO")] = False,
 ) -> None:
-    """Load-test calibration: N simulated vehicles through router, RSUs and OBU workers on loopback."""
+    """Load-test calibration: N simulated vehicles through router, RSUs and OBU workers on loopback.
+
+    The world is the load scenario on ``--road-db`` (the bundled corridor takes about 30 cars per 80 s signal
+    cycle; ``road_db/data/ring.json`` about 400 at once). See ``--sweep`` for what "holds real time" means.
+    """
     console = Console(stderr=True)
     if road_db is not None and not road_db.is_file():
         raise CliError(f"--road-db: no such file {road_db}")
+    if sweep is not None and vehicles is not None:
+        raise CliError("give --vehicles or --sweep, not both")
+    if vehicles is not None and not 1 <= vehicles <= 5000:
+        raise CliError(f"--vehicles: {vehicles}: must be in [1, 5000]")
+    if not 10.0 <= duration <= 3600.0:
+        raise CliError(f"--duration: {duration:g} s: must be in [10, 3600] s")
+    if not 0.8 <= headway_s <= 4.0:
+        raise CliError(f"--headway-s: {headway_s:g} s: must be in [0.8, 4] s (a platoon at a shorter headway "
+                       f"cannot be told apart by its loops)")
+    if not CAN_RATE_RANGE_HZ[0] <= rate_hz <= CAN_RATE_RANGE_HZ[1]:
+        raise CliError(f"--rate-hz: {rate_hz:g} Hz: the CAN sample rate must be in "
+                       f"[{CAN_RATE_RANGE_HZ[0]:g}, {CAN_RATE_RANGE_HZ[1]:g}] Hz")
+    if not 0.1 <= report_rate_hz <= 50.0:
+        raise CliError(f"--report-rate-hz: {report_rate_hz:g} Hz: must be in [0.1, 50] Hz")
+    if obus_per_worker is not None and not 1 <= obus_per_worker <= 500:
+        raise CliError(f"--obus-per-worker: {obus_per_worker}: must be in [1, 500]")
+    if streams not in ("auto", "corridor", "topology"):
+        raise CliError(f"--streams: {streams!r}: one of auto, corridor, topology")
+    try:
+        sizes = parse_sizes(sweep) if sweep is not None else None
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     tmp = None if work_dir is not None else tempfile.TemporaryDirectory(prefix="cvis-loadtest-")
     root = work_dir if work_dir is not None else Path(tmp.name if tmp is not None else ".")
-    cfg = LoadTestConfig(vehicles=vehicles, duration_s=duration, work_dir=root, road_db=road_db,
-                         headway_s=headway_s, seed=seed, obus_per_worker=obus_per_worker, report_rate_hz=rate_hz,
-                         verbose=verbose)
+    cfg = LoadTestConfig(vehicles=vehicles or 20, duration_s=duration, work_dir=root, road_db=road_db,
+                         headway_s=headway_s, seed=seed, obus_per_worker=obus_per_worker,
+                         report_rate_hz=report_rate_hz, can_rate_hz=rate_hz,
+                         lanes=parse_lanes(lanes) if lanes is not None else None, streams=streams, verbose=verbose)
     try:
         with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
                       TimeElapsedColumn(), console=console, transient=True) as bar:
@@ -106,7 +189,29 @@ def loadtest(
                            info=f"{p.sim_s:5.1f} s  {p.reports_per_s:6.0f} reports/s  {p.calibrations} "
                                 f"calibrations  {p.accepted_reports} tracking")
 
-            result: LoadTestResult = run_loadtest(cfg, on_progress, lambda m: console.print(m))
+            def say(message: str) -> None:
+                console.print(message)
+
+            if sizes is None:
+                result: LoadTestResult = run_loadtest(cfg, on_progress, say)
+            else:
+                def on_start(k: int, of: int, n: int) -> None:
+                    bar.reset(task, total=duration, info="starting")
+                    bar.update(task, description=f"sweep {k}/{of}: {n} vehicles")
+                    console.print(f"sweep {k}/{of}: {n} vehicles for {duration:g} s")
+
+                def on_done(row: dict[str, Any]) -> None:
+                    if row["obus"] is None:
+                        console.print(f"  {row['vehicles']} vehicles: {row['error']}")
+                    else:
+                        console.print(f"  {row['vehicles']} vehicles: "
+                                      f"{'holds real time' if row['holds_real_time'] else 'NOT real time'} "
+                                      f"(RTF {_f(row['real_time_factor'], '', 3)}, lag p99 "
+                                      f"{_f(row['report_lag_p99_ms'], ' ms', 1)}, "
+                                      f"{_f(row['obu_cpu_ms_per_sim_s'], ' ms', 2)} CPU per sim s per OBU)")
+
+                swept = run_sweep(sizes, cfg, on_start=on_start, on_done=on_done, on_progress=on_progress,
+                                  on_message=say)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     except SystemRunError as exc:
@@ -114,6 +219,16 @@ def loadtest(
     finally:
         if tmp is not None:
             tmp.cleanup()
+    if sizes is not None:
+        out_console = Console() if sys.stdout.isatty() else Console(width=150)  # 14 columns
+        out_console.print(sweep_table(swept))
+        if out is not None:
+            write_json(swept, out)
+            console.print(f"sweep: {out}")
+        if plot is not None:
+            for p in write_sweep_plots(swept["rows"], plot):
+                console.print(f"plot: {p}")
+        return
     Console().print(report_table(result.report))
     if out is not None:
         write_json(result.report, out)

@@ -3,7 +3,8 @@
 It reuses :mod:`cvis.scoring` (a :class:`~cvis.scoring.RunScore`) and adds what a load test asks: calibration
 messages sent / received / applied and lost, association totals (ambiguous from the OBUs' counters), latencies,
 position errors with p50 and lane correct % by status and by distance since calibration, message loss per stream,
-CPU and memory per process, and the real-time factor.
+CPU and memory per process (over the whole process life and over the simulated run alone), the CPU cost per
+hosted OBU, the real-time factor and the verdict "holds real time" (:data:`REAL_TIME_CRITERIA`).
 
 Clocks: receive times and report times are UTC ns on the common clock of the run (see :mod:`cvis.system`);
 durations in the report are ms or s as their names say; distances m.
@@ -22,8 +23,8 @@ import numpy as np
 from cvis.scoring import Actuation, LatencyStats, PositionError, RunScore, latency_stats
 from protocol.status import Heartbeat
 
-__all__ = ["DISTANCE_BINS_M", "REPORT_SECTIONS", "ProcessStats", "build_report", "distance_rows", "error_row",
-           "finite"]
+__all__ = ["DISTANCE_BINS_M", "REAL_TIME_CRITERIA", "REPORT_SECTIONS", "ProcessStats", "build_report", "distance_rows",
+           "error_row", "finite", "real_time_verdict"]
 
 REPORT_SECTIONS = ("config", "calibration", "association", "latency_ms", "accuracy", "by_distance", "loss",
                    "processes", "realtime")
@@ -31,6 +32,14 @@ REPORT_SECTIONS = ("config", "calibration", "association", "latency_ms", "accura
 
 DISTANCE_BINS_M = (0.0, 25.0, 50.0, 100.0, 150.0, 200.0, 300.0, 500.0, math.inf)
 """Edges of the distance-since-calibration bins, m."""
+
+REAL_TIME_CRITERIA: dict[str, float] = {"real_time_factor_min": 0.98, "report_lag_p99_max_ms": 100.0,
+                                        "late_frames_max_pct": 0.1, "late_after_ms": 50.0, "queue_overflow_max": 0}
+"""A run **holds real time** when all of: the real-time factor (simulated seconds per wall second, from the report
+times against their receive times) is at least ``real_time_factor_min``; the lag from a position's computation (its
+CAN time) to the collector is at most ``report_lag_p99_max_ms`` at p99; at most ``late_frames_max_pct`` % of the CAN
+frames were sent more than ``late_after_ms`` after their time (a worker that falls behind sends them late); no OBU
+queue overflowed."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,10 +52,19 @@ class ProcessStats:
     wall_s: float
     rss_max_mb: float
     obus: int = 0
+    run_cpu_s: float | None = None
+    """CPU seconds over the simulated run alone (None: not measured), over ``run_wall_s`` seconds."""
+    run_wall_s: float = 0.0
 
     @property
     def cpu_pct(self) -> float:
         return 100.0 * self.cpu_s / self.wall_s if self.wall_s > 0 else math.nan
+
+    @property
+    def run_cpu_pct(self) -> float:
+        if self.run_cpu_s is None or self.run_wall_s <= 0:
+            return math.nan
+        return 100.0 * self.run_cpu_s / self.run_wall_s
 
 
 def finite(value: float) -> float | None:
@@ -88,16 +106,36 @@ def _counter_sum(beats: Mapping[str, Heartbeat | None], role: str, name: str) ->
     return sum(hb.counters.get(name, 0) for hb in beats.values() if hb is not None and hb.role == role)
 
 
+def real_time_verdict(realtime: Mapping[str, Any], criteria: Mapping[str, float] = REAL_TIME_CRITERIA
+                      ) -> tuple[bool, list[str]]:
+    """Whether the ``realtime`` section of a report holds real time (:data:`REAL_TIME_CRITERIA`), and why not."""
+    why = []
+    rtf = realtime.get("real_time_factor")
+    if rtf is None or rtf < criteria["real_time_factor_min"]:
+        why.append(f"real-time factor {rtf} < {criteria['real_time_factor_min']}")
+    lag = realtime.get("report_lag_p99_ms")
+    if lag is None or lag > criteria["report_lag_p99_max_ms"]:
+        why.append(f"report lag p99 {lag} ms > {criteria['report_lag_p99_max_ms']:g} ms")
+    late = realtime.get("can_late_pct")
+    if late is None or late > criteria["late_frames_max_pct"]:
+        why.append(f"{late} % of CAN frames more than {criteria['late_after_ms']:g} ms late "
+                   f"(> {criteria['late_frames_max_pct']:g} %)")
+    if realtime.get("queue_overflow", 0) > criteria["queue_overflow_max"]:
+        why.append(f"{realtime.get('queue_overflow')} OBU queue overflows")
+    return not why, why
+
+
 def build_report(*, config: Mapping[str, Any], score: RunScore, actuations: Sequence[Actuation],
                  calibrations_received: Sequence[tuple[str, int]], reports: Sequence[tuple[int, int, str]],
                  final_status: Mapping[str, Heartbeat | None], processes: Sequence[ProcessStats],
-                 offset_ns: int, max_lag_ms: float = 200.0) -> dict[str, Any]:
+                 offset_ns: int, worker_loops: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
     """The load test report (sections :data:`REPORT_SECTIONS`).
 
     ``calibrations_received``: ``(loop_id, actuate_time_ns)`` of every calibration the collector got (common
     clock); ``reports``: ``(received_ns, t_ns, vehicle_id)`` of every position report; ``actuations`` on the sim
-    clock (``offset_ns`` earlier). The run kept up with real time when the report lag p99 stays under
-    ``max_lag_ms``.
+    clock (``offset_ns`` earlier); ``worker_loops``: each worker's loop statistics (:mod:`cvis.loadtest_worker`).
+    ``realtime.holds_real_time`` is :func:`real_time_verdict`; ``realtime.obu_cpu_ms_per_sim_s`` the workers' CPU
+    over the simulated run per simulated second per hosted OBU (ms).
     """
     expected = {(a.loop_id, a.on_time_ns + offset_ns) for a in actuations}
     got = set(calibrations_received)
@@ -137,8 +175,16 @@ def build_report(*, config: Mapping[str, Any], score: RunScore, actuations: Sequ
         "calibrations": {"expected": len(expected), "received": len(got & expected), "lost": len(expected - got)},
         "unanswered_status": list(score.counts.unanswered),
     }
+    loops = worker_loops or {}
     procs = {p.name: {"pid": p.pid, "cpu_pct": finite(p.cpu_pct), "cpu_s": p.cpu_s, "rss_max_mb": p.rss_max_mb,
-                      "obus": p.obus} for p in processes}
+                      "obus": p.obus, "run_cpu_pct": finite(p.run_cpu_pct), "run_cpu_s": p.run_cpu_s,
+                      **({"loop": dict(loops[p.name])} if p.name in loops else {})} for p in processes}
+    hosted = [p for p in processes if p.obus and p.run_cpu_s is not None and p.run_wall_s > 0]
+    n_obus = sum(p.obus for p in hosted)
+    per_obu_ms = (1e3 * sum(p.run_cpu_s or 0.0 for p in hosted) / max(p.run_wall_s for p in hosted) / n_obus
+                  if hosted and n_obus else None)
+    total = [p for p in processes if p.run_cpu_s is not None and p.run_wall_s > 0]
+    total_cores = (sum(p.run_cpu_s or 0.0 for p in total) / max(p.run_wall_s for p in total)) if total else None
     if reports:
         rx = np.array([r[0] for r in reports], dtype=np.float64)
         tt = np.array([r[1] for r in reports], dtype=np.float64)
@@ -148,14 +194,21 @@ def build_report(*, config: Mapping[str, Any], score: RunScore, actuations: Sequ
     lag_p99 = latency["report_to_collector"]["p99"]
     late_frames = _counter_sum(final_status, "obu", "feed_late_frames")
     frames = _counter_sum(final_status, "obu", "feed_frames_sent")
-    realtime = {
+    realtime: dict[str, Any] = {
         "sim_s": sim_s, "wall_s": wall_s, "real_time_factor": sim_s / wall_s if wall_s > 0 else None,
         "report_lag_p99_ms": lag_p99, "can_frames_sent": frames, "can_frames_late": late_frames,
+        "can_late_pct": 100.0 * late_frames / frames if frames else None,
         "can_late_max_ms": max((hb.counters.get("feed_late_max_us", 0) / 1000.0 for hb in final_status.values()
                                 if hb is not None and hb.role == "obu"), default=0.0),
         "queue_overflow": _counter_sum(final_status, "obu", "queue_overflow"),
-        "kept_up": bool(lag_p99 is not None and lag_p99 <= max_lag_ms),
+        "obu_cpu_ms_per_sim_s": per_obu_ms, "cpu_cores_used": total_cores,
+        "worker_overruns": sum(int(lp.get("overruns", 0)) for lp in loops.values()),
+        "worker_turns": sum(int(lp.get("turns", 0)) for lp in loops.values()),
+        "criteria": dict(REAL_TIME_CRITERIA),
     }
+    holds, why = real_time_verdict(realtime)
+    realtime["holds_real_time"] = holds
+    realtime["not_real_time_because"] = why
     return {"config": dict(config), "calibration": calibration, "association": association, "latency_ms": latency,
             "accuracy": accuracy, "by_distance": distance_rows(every), "loss": loss, "processes": procs,
             "realtime": realtime}

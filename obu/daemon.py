@@ -6,10 +6,12 @@ Wiring only: the logic is the tracker (pure), :mod:`obu.subscriptions` (pure) an
 Threads
 -------
 * python-can's ``Notifier`` thread runs :class:`obu.can.listener.SampleListener` (decode, never stops on a bad
-  frame), whose callback puts each :class:`obu.sample.MotionSample` on the daemon's queue;
+  frame), whose callback puts each :class:`obu.sample.MotionSample` on the daemon's queue (with ``poll_can`` there is
+  no Notifier: :meth:`ObuDaemon.step` reads the bus itself, for a host stepping many OBUs in one thread);
 * zenoh's threads run the calibration subscribers' callbacks, which only decode the payload, stamp its arrival
   time and put it (or a "bad payload" note) on the same queue -- they never call zenoh or block;
-* the replay feed (:mod:`obu.can_feed`), when the CAN source is a log;
+* the replay feed (:mod:`obu.can_feed`), when the CAN source is a log (``feed_opener``: a load-test host passes
+  its :class:`obu.can_feed.FeedHub`'s, which sends every hosted OBU's frames from the host's thread);
 * the main loop (:meth:`ObuDaemon.run`, or :meth:`ObuDaemon.step` driven by a host), the only thread touching the
   tracker: it drains the queue, feeds samples and calibrations in time order, publishes reports, answers the
   queryables (taken off their channels, never inside a callback) and moves the subscriptions.
@@ -18,8 +20,10 @@ Time
 ----
 One clock: CAN frame times (the bus receive time; for a replay the log time shifted onto the common epoch) and the
 calibrations' actuation times (the RSUs' clock) are UTC ns, assumed synchronised. A calibration's arrival time is
-the daemon's clock (``clock_ns``) in the zenoh callback. Samples and calibrations of one drained batch are fed in
-time order (sample time, arrival time; a sample first on a tie). Reports are made on the grid of multiples of
+the daemon's clock (``clock_ns``) in the zenoh callback. Samples and calibrations are fed in time order (sample
+time, arrival time; a sample first on a tie): a calibration that arrives before the CAN samples of its arrival time
+(CAN read late: a busy host) waits for them, at most ``_MAX_CAL_WAIT_NS`` (2 s, daemon clock) or until CAN is silent
+for ``can_silence_s`` (before the first sample it is not held). Reports are made on the grid of multiples of
 ``1 / report_rate_hz`` on the CAN time base: when a sample later than the next grid time arrives, the report for
 that grid time is made (after every input before it) and published, so report times are CAN sample times. When no
 sample came for ``can_silence_s`` (monotonic clock), reports go on from the clock, at the grid time now (the tracker
@@ -72,10 +76,10 @@ from cvis.pubsub import declare_publisher, reply
 from obu.can.decoder import FrameDecoder
 from obu.can.listener import SampleListener
 from obu.can.source import CanSettings, can_filters_for, open_bus
-from obu.can_feed import CanLogFeed, FeedError, open_log_feed
+from obu.can_feed import FeedError, FeedOpener, LogFeed, open_log_feed
 from obu.profile import VehicleProfile
 from obu.sample import MotionSample
-from obu.settings import ObuSettings, tracker_config
+from obu.settings import ObuSettings, apply_start_pose, tracker_config
 from obu.state_file import StateKeeper
 from obu.subscriptions import initial_sections, sections_to_subscribe
 from obu.tracker import Method, Tracker
@@ -105,6 +109,8 @@ SOFTWARE_VERSION = "cvis-obu/0.1"
 _Queryable = zenoh.Queryable[zenoh.Handler[zenoh.Query]]
 _LOG_FIRST = 20
 _MAX_BATCH = 10_000
+_MAX_POLL = 10_000
+_MAX_CAL_WAIT_NS = 2_000_000_000
 
 
 class DaemonError(RuntimeError):
@@ -152,7 +158,11 @@ class ObuDaemon:
         *,
         clock_ns: Callable[[], int] = time.time_ns,
         monotonic_s: Callable[[], float] = time.monotonic,
+        feed_opener: FeedOpener = open_log_feed,
+        poll_can: bool = False,
     ) -> None:
+        """``feed_opener`` makes the replay feed of ``can.log_file``; ``poll_can``: no Notifier thread, :meth:`step`
+        reads the bus (at most 10 000 frames a step)."""
         self.settings = settings
         self.vehicle_id = settings.vehicle_id
         self.session = session
@@ -179,6 +189,7 @@ class ObuDaemon:
             params = self.state.load()
         self.tracker = Tracker(index, profile, method=settings.method, vehicle_id=self.vehicle_id,
                                config=tracker_config(settings), params=params)
+        apply_start_pose(self.tracker, settings.start, index, clock_ns())  # [start] pose, if any
         self._period_ns = max(round(1e9 / settings.report_rate_hz), 1)
         self._silence_s = settings.can_silence_s
         self._next_report_ns: int | None = None
@@ -200,7 +211,13 @@ class ObuDaemon:
             self._listener = SampleListener(self._decoder, self._put_sample)
         self._bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None
-        self.feed: CanLogFeed | None = None
+        self.feed: LogFeed | None = None
+        self._feed_opener = feed_opener
+        self._poll_can = poll_can
+        self._polled: list[_Item] | None = None
+        self._held: list[_Cal] = []
+        self._any_sample = False
+        self._keys: dict[str | None, str] = {}
         self._started = False
         self._closed = False
 
@@ -214,6 +231,9 @@ class ObuDaemon:
                 self._overflow += 1
 
     def _put_sample(self, sample: MotionSample) -> None:
+        if self._polled is not None:  # poll_can: the main thread is polling, no queue needed
+            self._polled.append(sample)
+            return
         self._put(sample)
 
     def _on_calibration(self, sample: zenoh.Sample) -> None:
@@ -269,10 +289,11 @@ class ObuDaemon:
             self._bus = open_bus(bus_settings, can_filters=filters)
         except (can.CanError, OSError, ValueError) as exc:
             raise DaemonError(f"can: cannot open {bus_settings.interface} channel {channel}: {exc}") from None
-        self._notifier = can.Notifier(self._bus, [self._listener], timeout=0.1)
+        if not self._poll_can:
+            self._notifier = can.Notifier(self._bus, [self._listener], timeout=0.1)
         if cfg.log_file is not None:
             try:
-                self.feed = open_log_feed(cfg.log_file, channel or f"obu_{self.vehicle_id}", epoch_ns=cfg.epoch_ns,
+                self.feed = self._feed_opener(cfg.log_file, channel or f"obu_{self.vehicle_id}", epoch_ns=cfg.epoch_ns,
                                           lead_s=cfg.lead_s, file_t0_ns=cfg.file_t0_ns,
                                           realtime=cfg.replay == "realtime", clock_ns=self._clock_ns)
             except FeedError as exc:
@@ -290,6 +311,9 @@ class ObuDaemon:
             self._notifier.stop(timeout=1.0)
         if self._bus is not None:
             self._bus.shutdown()
+        for cal in self._held:  # calibrations still waiting for their samples
+            self.tracker.on_calibration(cal.msg, cal.received_at_ns)
+        self._held = []
         self._save_state(final=True)
         self.tracker.drain_outcomes()
         try:
@@ -313,11 +337,15 @@ class ObuDaemon:
 
     # --- the main loop -------------------------------------------------------------------------------------------
 
-    def step(self, timeout_s: float) -> bool:
+    def step(self, timeout_s: float, *, poll_bus: bool = True, frames: int | None = None) -> bool:
         """One main-loop turn: wait up to ``timeout_s`` for input, process it, serve queries, keep up the
-        subscriptions and the state file. Returns False once a replay with ``exit_at_end`` is over."""
+        subscriptions and the state file. Returns False once a replay with ``exit_at_end`` is over.
+        With ``poll_can`` the host may say what waits on the bus: ``poll_bus=False``, nothing (it is not read this
+        turn); ``frames``, that many frames (read exactly those, not once more to find it empty)."""
+        if self._poll_can and poll_bus:
+            self._poll_bus(_MAX_POLL if frames is None else min(frames, _MAX_POLL), frames is None)
         items = self._drain(timeout_s)
-        if items:
+        if items or self._held:
             self._process(items)
         self._clock_report()
         self._serve()
@@ -334,12 +362,32 @@ class ObuDaemon:
             return False
         return True
 
-    def _drain(self, timeout_s: float) -> list[_Item]:
+    def _poll_bus(self, limit: int, until_empty: bool) -> None:
+        """``poll_can``: hand up to ``limit`` frames waiting on the bus to the listener (which never raises); with
+        ``until_empty`` one more read may find the bus empty."""
+        bus = self._bus
+        if bus is None:
+            return
+        on_message = self._listener.on_message_received
+        self._polled = []
         try:
-            first = self._queue.get(timeout=timeout_s) if timeout_s > 0 else self._queue.get_nowait()
+            for _ in range(limit):
+                msg = bus.recv(0.0)
+                if msg is None:
+                    return
+                on_message(msg)
+            if until_empty and (msg := bus.recv(0.0)) is not None:  # more than the limit waited: one more now
+                on_message(msg)
+        except (can.CanError, OSError, ValueError) as exc:
+            self._listener.on_error(exc)
+
+    def _drain(self, timeout_s: float) -> list[_Item]:
+        polled, self._polled = self._polled or [], None
+        try:
+            first = self._queue.get(timeout=timeout_s) if timeout_s > 0 and not polled else self._queue.get_nowait()
         except queue.Empty:
-            return []
-        items = [first]
+            return polled
+        items = [*polled, first]
         get = self._queue.get_nowait
         try:
             while len(items) < _MAX_BATCH:
@@ -352,7 +400,7 @@ class ObuDaemon:
 
     def _process(self, items: list[_Item]) -> None:
         samples: list[MotionSample] = []
-        cals: list[_Cal] = []
+        cals, self._held = self._held, []
         for item in items:
             if isinstance(item, MotionSample):
                 samples.append(item)
@@ -369,10 +417,18 @@ class ObuDaemon:
                 ci += 1
             self._report_until(sample.t_ns)
             tracker.on_sample(sample)
-        for cal in cals[ci:]:
-            tracker.on_calibration(cal.msg, cal.received_at_ns)
         if samples:
             self._last_sample_mono = self._mono()
+            self._any_sample = True
+        if ci < len(cals):  # arrived after the last sample: wait for the samples of their time, within bounds
+            hold_after = self._clock_ns() - _MAX_CAL_WAIT_NS
+            silent = self._mono() - self._last_sample_mono >= self._silence_s
+            for cal in cals[ci:]:
+                if self._any_sample and not silent and cal.received_at_ns > hold_after \
+                        and len(self._held) < _MAX_BATCH:
+                    self._held.append(cal)
+                else:
+                    tracker.on_calibration(cal.msg, cal.received_at_ns)
         self._log_outcomes()
 
     def _bad(self, item: _Bad) -> None:
@@ -431,7 +487,9 @@ class ObuDaemon:
         data = encode(rep)
         self.latest = rep
         self._latest_bytes = data
-        key = position_key_for(rep)
+        key = self._keys.get(rep.section_id)
+        if key is None:
+            key = self._keys[rep.section_id] = position_key_for(rep)
         try:
             pub = self._publishers.get(key)
             if pub is None:

@@ -49,6 +49,7 @@ import math
 from dataclasses import dataclass, field
 from typing import TypeVar
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from obu.reckoning.types import ReckonedState, wrap_angle_rad
@@ -190,6 +191,8 @@ class MapMatcher:
         self._conns_from: dict[str, list[_ConnGeom]] = {}
         self._continuations: dict[str, list[Connection]] = {}
         self._all_conns: list[_ConnGeom] = []
+        self._boxes = _segment_boxes(index, 2.0 * self.config.max_distance_m + self.config.section_margin_m)
+        self._off_at: tuple[float, float, float] | None = None
         pad = self.config.max_connection_offset_m
         for inter in index.db.intersections:
             for conn in inter.connections:
@@ -317,8 +320,17 @@ class MapMatcher:
         return None if best is None else (best[1], best[2], best[3])
 
     def _global(self, x_m: float, y_m: float, heading_rad: float) -> _Found:
+        """The whole map's best match. Two shortcuts with the same outcome: a point outside every centreline
+        segment's box grown by its lanes, twice ``max_distance_m`` and ``section_margin_m`` is no section's (only
+        the connections are searched); the point of the last off-map answer, while no connection is followed, is off
+        the map again (a silent vehicle's pose stays put, and its reports come 10 times a second)."""
         cfg = self.config
-        proj = self.index.project(x_m, y_m, heading_rad, max_distance_m=cfg.max_distance_m)
+        here = (x_m, y_m, heading_rad)
+        if self._track.conn is None and here == self._off_at:
+            return None
+        b = self._boxes
+        near = bool(np.any((b[:, 0] <= x_m) & (x_m <= b[:, 2]) & (b[:, 1] <= y_m) & (y_m <= b[:, 3])))
+        proj = self.index.project(x_m, y_m, heading_rad, max_distance_m=cfg.max_distance_m) if near else None
         if proj is not None:
             fit = self._section_fit(proj.section_id, x_m, y_m, heading_rad, proj.s_m)
             if fit is not None:
@@ -326,6 +338,7 @@ class MapMatcher:
         geoms = [g for g in self._all_conns if g.box[0] <= x_m <= g.box[2] and g.box[1] <= y_m <= g.box[3]]
         chosen = self._best_connection(geoms, x_m, y_m, heading_rad)
         if chosen is None:
+            self._off_at = here if self._track.conn is None else None
             return None
         # only the movements of the chosen one's approach compete from now on
         return _OnConnection(self._conns_from.get(chosen[0].conn.from_section, geoms), chosen)
@@ -496,6 +509,18 @@ def _containing(bands: dict[str, tuple[float, float]], offset_m: float) -> str:
         if d < best_d:
             best, best_d = lane_id, d
     return best
+
+
+def _segment_boxes(index: RoadIndex, margin_m: float) -> np.ndarray:
+    """``(n, 4)``: ``xmin, ymin, xmax, ymax`` of every centreline segment grown by its section's lane extent and
+    ``margin_m``: a point outside them all is farther than that from every segment."""
+    rows = []
+    for sid in index.section_ids:
+        sec = index.section(sid)
+        grow = max(abs(la.centre_offset_m) + la.width_m / 2.0 for la in sec.lanes) + margin_m
+        for (xa, ya), (xb, yb) in zip(sec.centreline, sec.centreline[1:], strict=False):
+            rows.append((min(xa, xb) - grow, min(ya, yb) - grow, max(xa, xb) + grow, max(ya, yb) + grow))
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 4)
 
 
 def _normalised(weights: dict[_K, float]) -> dict[_K, float]:

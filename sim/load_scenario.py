@@ -1,8 +1,20 @@
-"""The ``load`` scenario of ``cvis loadtest``: N cars in dense traffic on the bundled corridor (pure: no I/O, no clock).
+"""The ``load`` scenario of ``cvis loadtest``: N cars in dense traffic (pure: no I/O, no clock).
 
-Written for the bundled corridor (``road_db/data/corridor.json``) and its signal plans (cycle 80 s; I1 ``main``
-green 0-36 s and ``main_left`` 39-49 s; I2 offset 22 s) with the world starting at
-:data:`sim.world.DEFAULT_T0_NS` (phase 0). Times are seconds after the world start, speeds m/s, distances m.
+Two sets of streams (option ``streams``; ``"auto"``, the default, takes the corridor's on the bundled corridor and
+the topology's on any other database):
+
+* ``"corridor"`` -- hand-written for the bundled corridor (``road_db/data/corridor.json``) and its signal plans
+  (cycle 80 s; I1 ``main`` green 0-36 s and ``main_left`` 39-49 s; I2 offset 22 s), described below;
+* ``"topology"`` -- derived from any database's sections, connections, signal plans and loops
+  (:mod:`sim.load_streams`): spawn points before every signalised stop line and every mid-block loop, routes
+  straight on, the start-hint rule kept by speed bounds. On the load-test ring (``road_db/data/ring.json``) the
+  cars placed in the first wave drive round for the whole run: a few hundred at once.
+
+Both with the world starting at :data:`sim.world.DEFAULT_T0_NS` (every plan at phase 0) and the same groups
+(singles with lane changes, side-by-side pairs, platoons at ``headway_s``, turning cars); ``lanes`` limits the lanes
+cars depart in (lane indices, 0 = rightmost). Times are seconds after the world start, speeds m/s, distances m.
+
+The corridor's streams:
 
 Cars enter at two **spawn points**, 30 m before a stop line, and only while their signal group is green:
 
@@ -38,11 +50,12 @@ from road_db.index import RoadIndex
 from sim.driver import DriverParams, LaneChangeSpec
 from sim.driver_style import REALISTIC_STYLE
 from sim.ecu import REALISTIC, SENSOR_PRESETS, SensorConfig
+from sim.load_streams import V_MAX_MPS, Reservations, Stream, as_follower, derive_streams
 from sim.route import Route, plan_route
 from sim.scenarios import ABREAST_STYLE, Scenario
 from sim.world import VehicleSpec
 
-__all__ = ["LOAD_DEFAULTS", "load_scenario", "max_vehicles"]
+__all__ = ["LOAD_DEFAULTS", "STREAM_SETS", "capacity", "load_scenario", "max_vehicles", "uses_corridor_streams"]
 
 CYCLE_S = 80.0
 _SPEED_MPS = 12.5
@@ -54,7 +67,11 @@ _NEEDED_SECTIONS = ("e_west", "e_link", "e_drop", "e_curve", "s1_out", "n1_out",
 
 LOAD_DEFAULTS: dict[str, float] = {"headway_s": 1.0, "lane_gap_s": 6.5, "spread_s": 0.15, "lane_change_rate": 0.3,
                                    "tail_s": 8.0}
-"""Default options: ``tail_s`` is how long before ``duration_s`` the last car departs."""
+"""Default options: ``tail_s`` is how long before ``duration_s`` the last car departs; ``lane_gap_s`` is the
+corridor streams' spacing in a spawn lane (the topology's come from the start-hint rule, at least
+``_TOPOLOGY_GAP_S`` apart)."""
+STREAM_SETS = ("auto", "corridor", "topology")
+_TOPOLOGY_GAP_S = 3.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,13 +133,15 @@ def _sensors(value: object) -> SensorConfig:
 
 
 def max_vehicles(duration_s: float, lane_gap_s: float = LOAD_DEFAULTS["lane_gap_s"],
-                 tail_s: float = LOAD_DEFAULTS["tail_s"]) -> int:
-    """An upper bound of the cars the spawn lanes take within ``duration_s`` (6 straight lanes, their green
-    windows, one car per ``lane_gap_s`` each)."""
+                 tail_s: float = LOAD_DEFAULTS["tail_s"], lanes: frozenset[int] | None = None) -> int:
+    """An upper bound of the cars the corridor's spawn lanes take within ``duration_s`` (6 straight lanes, or those
+    of ``lanes``, their green windows, one car per ``lane_gap_s`` each)."""
     horizon = max(duration_s - tail_s, 0.0)
     total = 0
     for name in (*_STRAIGHT["e"], *_STRAIGHT["w"]):
         stream = _STREAMS[name]
+        if lanes is not None and _lane_number(stream.spawn_lane) not in lanes:
+            continue
         t, n = 0.0, 0
         while t <= horizon and n < 100_000:
             if _in_window(stream, t):
@@ -135,9 +154,9 @@ def max_vehicles(duration_s: float, lane_gap_s: float = LOAD_DEFAULTS["lane_gap_
 
 
 class _Planner:
-    """Spawn bookkeeping: each spawn lane's next free departure time."""
+    """Spawn bookkeeping shared by both stream sets: the vehicle specs, the groups, the random stream."""
 
-    def __init__(self, index: RoadIndex, seed: int, options: dict[str, Any]) -> None:
+    def __init__(self, index: RoadIndex, seed: int, options: dict[str, Any], lanes: frozenset[int] | None) -> None:
         self.index = index
         self.seed = seed
         self.rng = random.Random(seed)
@@ -147,10 +166,34 @@ class _Planner:
         self.lc_rate = float(options["lane_change_rate"])
         self.sensors = _sensors(options.get("sensors", REALISTIC))
         self.profile = str(options.get("profile", "cvis_sim_car"))
+        self.lanes = lanes
         self.free_s: dict[str, float] = {}
         self.specs: list[VehicleSpec] = []
         self.groups: dict[str, int] = {}
         self._routes: dict[str, Route] = {}
+
+    def allowed(self, lane_index: int) -> bool:
+        return self.lanes is None or lane_index in self.lanes
+
+    def count(self, group: str) -> None:
+        self.groups[group] = self.groups.get(group, 0) + 1
+
+    def spec(self, route: Route, t_s: float, *, changes: tuple[LaneChangeSpec, ...] = (), follow: bool = False,
+             abreast: bool = False) -> None:
+        k = len(self.specs)
+        if follow:  # IDM gap s* = s0 + v T for a front-to-front headway of headway_s
+            gap_s = max(0.3, (_SPEED_MPS * self.headway_s - _LENGTH_M - _MIN_GAP_M) / _SPEED_MPS)
+            factor = 1.15 * _SPEED_MPS / _POSTED_MPS
+        else:
+            gap_s, factor = 1.2, self.rng.uniform(0.7, 0.8)
+        style = ABREAST_STYLE if abreast else REALISTIC_STYLE
+        driver = DriverParams(style=style, seed=(self.seed * 1000 + k) * 7919 + 3, desired_speed_factor=factor,
+                              time_headway_s=gap_s)
+        self.specs.append(VehicleSpec(f"v{k:04d}", route, depart_s=round(t_s, 3), initial_speed_mps=_SPEED_MPS,
+                                      profile=self.profile, sensors=self.sensors, driver=driver, lane_changes=changes,
+                                      seed=self.seed * 1000 + k))
+
+    # --- the corridor's streams ---------------------------------------------------------------------------------
 
     def route(self, stream: _Stream) -> Route:
         if stream.name not in self._routes:
@@ -164,18 +207,7 @@ class _Planner:
 
     def add(self, stream: _Stream, t_s: float, *, changes: tuple[LaneChangeSpec, ...] = (),
             follow: bool = False, abreast: bool = False) -> None:
-        k = len(self.specs)
-        if follow:  # IDM gap s* = s0 + v T for a front-to-front headway of headway_s
-            gap_s = max(0.3, (_SPEED_MPS * self.headway_s - _LENGTH_M - _MIN_GAP_M) / _SPEED_MPS)
-            factor = 1.15 * _SPEED_MPS / _POSTED_MPS
-        else:
-            gap_s, factor = 1.2, self.rng.uniform(0.7, 0.8)
-        style = ABREAST_STYLE if abreast else REALISTIC_STYLE
-        driver = DriverParams(style=style, seed=(self.seed * 1000 + k) * 7919 + 3, desired_speed_factor=factor,
-                              time_headway_s=gap_s)
-        self.specs.append(VehicleSpec(f"v{k:04d}", self.route(stream), depart_s=round(t_s, 3),
-                                      initial_speed_mps=_SPEED_MPS, profile=self.profile, sensors=self.sensors,
-                                      driver=driver, lane_changes=changes, seed=self.seed * 1000 + k))
+        self.spec(self.route(stream), t_s, changes=changes, follow=follow, abreast=abreast)
         self.free_s[stream.spawn_lane] = t_s + self.lane_gap_s + stream.extra_gap_s
 
     def lane_change(self, stream: _Stream) -> tuple[LaneChangeSpec, ...]:
@@ -183,43 +215,106 @@ class _Planner:
         if stream.lane_change_section is None or self.rng.random() > self.lc_rate:
             return ()
         lane = _lane_number(stream.spawn_lane)
-        dirs = [d for d in (-1, 1) if 1 <= lane + d <= 2]  # lane 0 turns right at the next junction: stay off it
+        dirs = [d for d in (-1, 1) if 1 <= lane + d <= 2 and self.allowed(lane + d)]  # lane 0 turns right next
         if not dirs or lane == 0:
             return ()
         return (LaneChangeSpec(stream.lane_change_section, self.rng.uniform(60.0, 150.0), self.rng.choice(dirs),
                                self.rng.uniform(4.0, 6.0)),)
 
 
-def load_scenario(index: RoadIndex, seed: int = 0, **options: Any) -> Scenario:
-    """``vehicles`` cars within ``duration_s`` (module docstring). Options: ``vehicles`` (default 20),
-    ``duration_s`` (60), ``headway_s`` (1.0, in [0.8, 4]), ``lane_gap_s`` (7, >= 6), ``spread_s`` (0.15, in
-    [0, 0.2]), ``lane_change_rate`` (0.3), ``tail_s`` (8), ``sensors``, ``profile``. Raises ``ValueError`` naming
-    a bad option, a road database without the corridor's sections, or too many cars for the duration."""
-    allowed = {"vehicles", "duration_s", *LOAD_DEFAULTS, "sensors", "profile"}
-    unknown = set(options) - allowed
-    if unknown:
-        raise ValueError(f"scenario 'load': unknown option(s) {sorted(unknown)}; allowed: {sorted(allowed)}")
-    opts: dict[str, Any] = {**LOAD_DEFAULTS, **options}
-    n = int(opts.get("vehicles", 20))
-    duration_s = float(opts.get("duration_s", 60.0))
+def uses_corridor_streams(index: RoadIndex, streams: str = "auto") -> bool:
+    """Whether :func:`load_scenario` takes the corridor's streams (``streams`` ``"auto"``: when the database has
+    every section they use). Raises ``ValueError`` for ``"corridor"`` on another database or an unknown value."""
+    if streams not in STREAM_SETS:
+        raise ValueError(f"scenario 'load': streams must be one of {', '.join(STREAM_SETS)}, got {streams!r}")
     missing = [s for s in _NEEDED_SECTIONS if s not in set(index.section_ids)]
-    if missing:
-        raise ValueError(f"scenario 'load': the road database has no section(s) {', '.join(missing)}: the load "
-                         f"scenario is written for the bundled corridor")
+    if streams == "corridor" and missing:
+        raise ValueError(f"scenario 'load': the road database has no section(s) {', '.join(missing)}: the corridor "
+                         f"streams are written for the bundled corridor")
+    return streams == "corridor" or (streams == "auto" and not missing)
+
+
+def _lanes_option(value: object) -> frozenset[int] | None:
+    if value is None:
+        return None
+    if isinstance(value, str | bytes) or not hasattr(value, "__iter__"):
+        raise ValueError(f"scenario 'load': lanes must be a list of lane indices (0 = rightmost), got {value!r}")
+    out = set()
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 15:
+            raise ValueError(f"scenario 'load': lanes: {v!r} is not a lane index in [0, 15]")
+        out.add(v)
+    if not out:
+        raise ValueError("scenario 'load': lanes: give at least one lane index")
+    return frozenset(out)
+
+
+def _check(opts: dict[str, Any], n: int, duration_s: float, corridor: bool) -> None:
     if not 1 <= n <= 5000:
         raise ValueError(f"scenario 'load': vehicles must be in [1, 5000], got {n}")
     if not 0.8 <= float(opts["headway_s"]) <= 4.0:
         raise ValueError(f"scenario 'load': headway_s must be in [0.8, 4] s, got {opts['headway_s']}")
-    if float(opts["lane_gap_s"]) < 6.0:
+    if corridor and float(opts["lane_gap_s"]) < 6.0:
         raise ValueError(f"scenario 'load': lane_gap_s must be >= 6 s (travel to the first row plus the "
                          f"acquisition window), got {opts['lane_gap_s']}")
     if not 0.0 <= float(opts["spread_s"]) <= 0.2:
         raise ValueError(f"scenario 'load': spread_s must be in [0, 0.2] s, got {opts['spread_s']}")
-    horizon_s = duration_s - float(opts["tail_s"])
-    if horizon_s <= 1.0:
+    if duration_s - float(opts["tail_s"]) <= 1.0:
         raise ValueError(f"scenario 'load': duration_s {duration_s:g} s leaves no time to depart "
                          f"(the last car departs tail_s = {opts['tail_s']:g} s before the end)")
-    plan = _Planner(index, seed, opts)
+
+
+def _options(options: dict[str, Any]) -> dict[str, Any]:
+    allowed = {"vehicles", "duration_s", *LOAD_DEFAULTS, "sensors", "profile", "lanes", "streams"}
+    unknown = set(options) - allowed
+    if unknown:
+        raise ValueError(f"scenario 'load': unknown option(s) {sorted(unknown)}; allowed: {sorted(allowed)}")
+    return {**LOAD_DEFAULTS, **options}
+
+
+def load_scenario(index: RoadIndex, seed: int = 0, **options: Any) -> Scenario:
+    """``vehicles`` cars within ``duration_s`` (module docstring). Options: ``vehicles`` (default 20),
+    ``duration_s`` (60), ``headway_s`` (1.0, in [0.8, 4]), ``lane_gap_s`` (6.5, >= 6; corridor streams),
+    ``spread_s`` (0.15, in [0, 0.2]), ``lane_change_rate`` (0.3), ``tail_s`` (8), ``lanes`` (lane indices cars
+    depart in; default all), ``streams`` (``auto`` / ``corridor`` / ``topology``), ``sensors``, ``profile``.
+    Raises ``ValueError`` naming a bad option, a database that cannot host the traffic, or too many cars."""
+    opts = _options(options)
+    n = int(opts.get("vehicles", 20))
+    duration_s = float(opts.get("duration_s", 60.0))
+    corridor = uses_corridor_streams(index, str(opts.get("streams", "auto")))
+    lanes = _lanes_option(opts.get("lanes"))
+    _check(opts, n, duration_s, corridor)
+    plan = _Planner(index, seed, opts, lanes)
+    placed = _corridor_traffic(plan, n, duration_s - float(opts["tail_s"])) if corridor else \
+        _topology_traffic(plan, n, duration_s, float(opts["tail_s"]))
+    if placed < n:
+        if corridor:
+            most = max_vehicles(duration_s, float(opts["lane_gap_s"]), float(opts["tail_s"]), lanes)
+            why = (f"spawn lanes one car per {opts['lane_gap_s']:g} s during their green; at most about {most}): "
+                   f"give a longer duration")
+        else:
+            why = ("the start-hint rule closes a spawn point once any car could reach its first loop; "
+                   f"{index.db.name or 'this database'}): give a longer duration, more lanes, or a bigger network "
+                   "(e.g. road_db/data/ring.json)")
+        raise ValueError(f"scenario 'load': only {placed} of {n} cars fit in {duration_s:g} s ({why}")
+    return Scenario("load", seed, plan.specs, duration_s,
+                    f"{n} cars in traffic: platoons at {opts['headway_s']:g} s, side-by-side pairs, turns, stops",
+                    {"vehicles": n, "duration_s": duration_s, "headway_s": float(opts["headway_s"]),
+                     "streams": "corridor" if corridor else "topology",
+                     "lanes": sorted(lanes) if lanes is not None else None, "groups": dict(plan.groups)})
+
+
+def capacity(index: RoadIndex, duration_s: float, seed: int = 0, **options: Any) -> int:
+    """How many cars :func:`load_scenario` places on ``index`` within ``duration_s`` (at most 5000)."""
+    opts = {**_options(options), "vehicles": 5000, "duration_s": duration_s}
+    corridor = uses_corridor_streams(index, str(opts.get("streams", "auto")))
+    plan = _Planner(index, seed, opts, _lanes_option(opts.get("lanes")))
+    if corridor:
+        return _corridor_traffic(plan, 5000, duration_s - float(opts["tail_s"]))
+    return _topology_traffic(plan, 5000, duration_s, float(opts["tail_s"]))
+
+
+def _corridor_traffic(plan: _Planner, n: int, horizon_s: float) -> int:
     rng = plan.rng
     t_s, attempts, misses = 0.5, 0, 0
     while len(plan.specs) < n and attempts < 40 * n + 4000 and t_s <= horizon_s:
@@ -233,15 +328,7 @@ def load_scenario(index: RoadIndex, seed: int = 0, **options: Any) -> Scenario:
         if misses >= 4:  # nothing fits at this time: move on
             misses = 0
             t_s += rng.uniform(0.2, 0.5)
-    if len(plan.specs) < n:
-        raise ValueError(f"scenario 'load': only {len(plan.specs)} of {n} cars fit in {duration_s:g} s (spawn lanes "
-                         f"one car per {opts['lane_gap_s']:g} s during their green; at most about "
-                         f"{max_vehicles(duration_s, float(opts['lane_gap_s']), float(opts['tail_s']))}): "
-                         f"give a longer duration")
-    return Scenario("load", seed, plan.specs, duration_s,
-                    f"{n} cars in traffic: platoons at {opts['headway_s']:g} s, side-by-side pairs, turns, stops",
-                    {"vehicles": n, "duration_s": duration_s, "headway_s": float(opts["headway_s"]),
-                     "groups": dict(plan.groups)})
+    return len(plan.specs)
 
 
 def _place(plan: _Planner, group: str, side: str, t_s: float, left: int) -> bool:
@@ -252,36 +339,152 @@ def _place(plan: _Planner, group: str, side: str, t_s: float, left: int) -> bool
         k = rng.choice((0, 1))
         a, b = straight[k], straight[k + 1]
         dt = rng.uniform(0.0, plan.spread_s)
-        if plan.free(a, t_s) and plan.free(b, t_s + dt):
+        if plan.allowed(k) and plan.allowed(k + 1) and plan.free(a, t_s) and plan.free(b, t_s + dt):
             plan.add(a, t_s, abreast=True)
             plan.add(b, t_s + dt, abreast=True)
-            plan.groups["pair"] = plan.groups.get("pair", 0) + 1
+            plan.count("pair")
             return True
         return False
     if group == "platoon" and left >= 2:
         k = rng.choice((1, 2))  # the leader's lane (lane 0 turns at the next junction)
         lead, follow = straight[k], straight[3 - k]
         t_f = t_s + plan.headway_s
-        if plan.free(lead, t_s) and plan.free(follow, t_f) and lead.lane_change_section is not None:
+        if plan.allowed(k) and plan.allowed(3 - k) and plan.free(lead, t_s) and plan.free(follow, t_f) \
+                and lead.lane_change_section is not None:
             direction = 1 if k == 2 else -1
             change = LaneChangeSpec(lead.lane_change_section, 60.0, direction, 4.0)
             plan.add(lead, t_s)
             plan.add(follow, t_f, changes=(change,), follow=True)
-            plan.groups["platoon"] = plan.groups.get("platoon", 0) + 1
+            plan.count("platoon")
             return True
         return False
     if group == "turn":
         choices = ["e0_right", "e2_left"] if side == "e" else ["w0_right"]
         stream = _STREAMS[rng.choice(choices)]
-        if plan.free(stream, t_s):
+        if plan.allowed(_lane_number(stream.spawn_lane)) and plan.free(stream, t_s):
             plan.add(stream, t_s)
-            plan.groups["turn"] = plan.groups.get("turn", 0) + 1
+            plan.count("turn")
             return True
         return False
-    free = [s for s in straight if plan.free(s, t_s)]
+    free = [s for s in straight if plan.allowed(_lane_number(s.spawn_lane)) and plan.free(s, t_s)]
     if not free:
         return False
     stream = rng.choice(free)
     plan.add(stream, t_s, changes=plan.lane_change(stream))
-    plan.groups["single"] = plan.groups.get("single", 0) + 1
+    plan.count("single")
     return True
+
+
+# --- the topology's streams -------------------------------------------------------------------------------------
+
+
+class _Topology:
+    """:func:`sim.load_streams.derive_streams` of a database with the start-hint bookkeeping; straight streams
+    grouped by spawn position for pairs and platoons."""
+
+    def __init__(self, plan: _Planner, duration_s: float) -> None:
+        self.plan = plan
+        self.index = plan.index
+        lanes = sorted(plan.lanes) if plan.lanes is not None else None
+        self.streams = derive_streams(plan.index, duration_s * V_MAX_MPS + 100.0, lanes)
+        self.res = Reservations(self.streams, _TOPOLOGY_GAP_S)
+        self.straight = [s for s in self.streams if s.turn == "straight"]
+        self.turns = [s for s in self.streams if s.turn != "straight"]
+        self.at: dict[tuple[str, float], dict[int, Stream]] = {}
+        for s in self.straight:
+            self.at.setdefault((s.spawn_section, s.start_s_m), {})[s.lane_index] = s
+        self.multi = [lanes_ for lanes_ in self.at.values() if any(k + 1 in lanes_ for k in lanes_)]
+
+    def _pick(self, cands: list[Stream], t_s: float) -> Stream | None:
+        """The first of ``cands`` (in random order) that may depart at ``t_s``."""
+        res, index = self.res, self.index
+        for s in self.plan.rng.sample(cands, len(cands)):
+            if res.ok(s, t_s, index):
+                return s
+        return None
+
+    def place(self, group: str, t_s: float, left: int) -> bool:
+        plan, rng, res = self.plan, self.plan.rng, self.res
+        if group in ("pair", "platoon") and left >= 2 and self.multi:
+            for lanes_ in rng.sample(self.multi, len(self.multi)):
+                if self._place_two(group, lanes_, t_s):
+                    plan.count(group)
+                    return True
+            return False
+        if group == "turn" and self.turns:
+            stream = self._pick(self.turns, t_s)
+            if stream is None:
+                return False
+            res.add(stream, t_s, 5.0)
+            plan.spec(stream.route, t_s)
+            plan.count("turn")
+            return True
+        stream = self._pick(self.straight, t_s)
+        if stream is None:
+            return False
+        res.add(stream, t_s)
+        plan.spec(stream.route, t_s, changes=self._lane_change(stream))
+        plan.count("single")
+        return True
+
+    def _place_two(self, group: str, lanes_: dict[int, Stream], t_s: float) -> bool:
+        """A pair (side by side within ``spread_s``) or a platoon (``b`` follows ``a`` at ``headway_s`` and changes
+        into its lane 60 m after the first loop) in two adjacent lanes of one spawn position."""
+        plan, rng, res, index = self.plan, self.plan.rng, self.res, self.index
+        k = rng.choice([k for k in lanes_ if k + 1 in lanes_])
+        a, b = (lanes_[k], lanes_[k + 1]) if rng.random() < 0.5 else (lanes_[k + 1], lanes_[k])
+        if group == "pair":
+            dt = rng.uniform(0.0, plan.spread_s)
+            if not (res.ok(a, t_s, index) and res.ok(b, t_s + dt, index)):
+                return False
+            res.add(a, t_s)
+            res.add(b, t_s + dt)
+            plan.spec(a.route, t_s, abreast=True)
+            plan.spec(b.route, t_s + dt, abreast=True)
+            return True
+        first = index.loop(a.first_loop)
+        follower = as_follower(index, b, a, first.s_m + 60.0) if b.lane_change is not None else None
+        t_f = t_s + plan.headway_s
+        if follower is None or not (res.ok(a, t_s, index) and res.ok(follower, t_f, index)):
+            return False
+        res.add(a, t_s)
+        res.add(follower, t_f)
+        change = LaneChangeSpec(index.loop(b.first_loop).section_id, first.s_m + 60.0,
+                                1 if a.lane_index > b.lane_index else -1, 4.0)
+        plan.spec(a.route, t_s)
+        plan.spec(follower.route, t_f, changes=(change,), follow=True)
+        return True
+
+    def _lane_change(self, stream: Stream) -> tuple[LaneChangeSpec, ...]:
+        rng = self.plan.rng
+        if stream.lane_change is None or rng.random() > self.plan.lc_rate:
+            return ()
+        section, lo, hi = stream.lane_change
+        n = len(self.index.section(section).lanes)
+        dirs = [d for d in (-1, 1) if 0 <= stream.lane_index + d < n and self.plan.allowed(stream.lane_index + d)]
+        if not dirs:
+            return ()
+        return (LaneChangeSpec(section, rng.uniform(lo, hi), rng.choice(dirs), rng.uniform(4.0, 6.0)),)
+
+
+def _topology_traffic(plan: _Planner, n: int, duration_s: float, tail_s: float) -> int:
+    topo = _Topology(plan, duration_s)
+    if not topo.streams:
+        raise ValueError(f"scenario 'load': the road database {plan.index.db.name!r} has no spawn point (a lane "
+                         f"30 m before a signalised stop line or a loop) in the lanes asked for: it cannot host the "
+                         f"load scenario")
+    rng = plan.rng
+    t_s, attempts, misses = 0.5, 0, 0
+    while len(plan.specs) < n and attempts < 40 * n + 4000 and t_s <= duration_s - tail_s:
+        attempts += 1
+        group = rng.choice(("single", "single", "pair", "platoon", "turn"))
+        if topo.place(group, t_s, n - len(plan.specs)):
+            misses = 0
+            continue
+        misses += 1
+        if misses >= 4:
+            misses = 0
+            t_s += rng.uniform(0.2, 0.5)
+            if not topo.res.open_streams(t_s):
+                break
+    return len(plan.specs)

@@ -102,7 +102,10 @@ def test_latencies_processes_and_real_time(outcome: Outcome) -> None:
         assert isinstance(p, dict) and p["cpu_pct"] > 0.0 and p["rss_max_mb"] > 20.0, (name, p)
     rt = _section(outcome, "realtime")
     assert isinstance(rt["real_time_factor"], float) and 0.97 < rt["real_time_factor"] < 1.03, rt
-    assert rt["kept_up"] is True and rt["queue_overflow"] == 0, rt
+    assert isinstance(rt["holds_real_time"], bool) and rt["queue_overflow"] == 0, rt  # the verdict is a bench's
+    assert rt["report_lag_p99_ms"] < 1000.0 and rt["can_frames_sent"] > 10_000, rt
+    assert isinstance(rt["obu_cpu_ms_per_sim_s"], float) and 0.0 < rt["obu_cpu_ms_per_sim_s"] < 100.0, rt
+    assert {"turns", "overruns", "busy_s", "max_turn_ms"} <= set(procs["worker00"]["loop"]), procs["worker00"]
     for log in (outcome.work / "logs").glob("*.log"):
         assert "Traceback" not in log.read_text(encoding="utf-8"), log
 
@@ -135,7 +138,7 @@ def test_the_load_scenario_mixes_groups_and_rejects_what_does_not_fit() -> None:
     with pytest.raises(ValueError, match="headway_s must be in"):
         load_scenario(INDEX, 0, vehicles=5, headway_s=0.2)
     with pytest.raises(ValueError, match="unknown option"):
-        load_scenario(INDEX, 0, vehicles=5, lanes=3)
+        load_scenario(INDEX, 0, vehicles=5, lane_count=3)
     assert 20 < max_vehicles(80.0) < 60
 
 

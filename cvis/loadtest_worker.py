@@ -1,0 +1,224 @@
+"""The OBU worker process of ``cvis loadtest`` (wiring only): up to ``obus_per_worker`` OBU daemons in one process.
+
+:func:`worker_main` runs in a process started with multiprocessing's ``spawn`` context: one zenoh client session,
+every hosted :class:`obu.daemon.ObuDaemon` on it, and **one thread** doing all the CAN work: every ``tick_s``
+(20 ms) the worker's :class:`obu.can_feed.FeedHub` sends every frame now due from all its OBUs' logs (merged in
+time order) through python-can onto each OBU's own ``virtual`` channel, then each daemon's :meth:`step` reads its
+bus (``poll_can``: no Notifier thread), processes samples and calibrations, publishes reports and serves its
+queries. No thread per OBU: at 50 Hz CAN hundreds of threads waking 175 times a second cost more than the OBUs'
+work. A turn that takes longer than ``tick_s`` is an overrun (counted; the next turn starts at once). The loop
+statistics go to ``stats_path`` (JSON) at the end. Frames sent more than ``late_after_s`` after their time are
+counted ``feed_late_frames`` in each OBU's status.
+
+The mid-run state-file writes are at most one a minute per OBU (``state_interval_s``): each is two fsyncs that
+stall every OBU of the worker; the final write at the end is kept.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from multiprocessing.context import SpawnContext, SpawnProcess
+from pathlib import Path
+
+from cvis.system import DaemonProcess, ExitInfo, SystemRunError
+
+__all__ = ["ObuSpec", "WorkerProcess", "WorkerSpec", "worker_main"]
+
+
+@dataclass(frozen=True)
+class ObuSpec:
+    """One OBU of a worker: its vehicle, CAN log, state file and start hint."""
+
+    vehicle_id: str
+    can_log: str
+    state_file: str
+    section_id: str | None = None
+    lane_id: str | None = None
+
+
+@dataclass(frozen=True)
+class WorkerSpec:
+    """What a worker runs (picklable: it crosses the spawn boundary)."""
+
+    name: str
+    endpoint: str
+    road_db: str
+    epoch_ns: int
+    report_rate_hz: float
+    obus: tuple[ObuSpec, ...]
+    log_path: str
+    max_runtime_s: float
+    verbose: bool = False
+    tick_s: float = 0.02
+    stats_path: str | None = None
+    late_after_s: float = 0.05
+    state_interval_s: float = 60.0
+    profile_path: str | None = None
+    """Measurement only: profile the loop (cProfile on this thread's CPU time, ``time.thread_time``) into this file."""
+
+
+def _say(path: str, text: str) -> None:
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(text + "\n")
+
+
+def worker_main(spec: WorkerSpec) -> None:
+    """The body of a worker process: open one zenoh session, start every OBU, step them in turn until SIGTERM /
+    SIGINT or ``max_runtime_s``, close them (state files written) and the session."""
+    import zenoh
+
+    from cvis.collector import client_config
+    from cvis.net import ZenohSettings
+    from obu.can_feed import FeedHub, HubFeed
+    from obu.daemon import ObuDaemon
+    from obu.settings import CanFeedSettings, ObuSettings, StartHint, StateSettings, load_resources
+
+    logging.basicConfig(filename=spec.log_path, level=logging.INFO if spec.verbose else logging.WARNING,
+                        format="%(asctime)s %(levelname)s %(processName)s %(name)s: %(message)s")
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    settings = [ObuSettings(
+        vehicle_id=o.vehicle_id, road_db=Path(spec.road_db), report_rate_hz=spec.report_rate_hz,
+        zenoh=ZenohSettings(mode="client", connect=[spec.endpoint]),
+        can=CanFeedSettings(log_file=Path(o.can_log), epoch_ns=spec.epoch_ns),
+        start=StartHint(section_id=o.section_id, lane_id=o.lane_id),
+        state=StateSettings(path=Path(o.state_file), min_interval_s=spec.state_interval_s)) for o in spec.obus]
+    index, profile = load_resources(settings[0], where=spec.name)
+    deadline = time.monotonic() + spec.max_runtime_s
+    hub = FeedHub(late_after_ns=round(spec.late_after_s * 1e9))
+    loop = _LoopStats(spec.tick_s)
+    with zenoh.open(client_config(spec.endpoint)) as session:
+        daemons = [ObuDaemon(s, session, index, profile, feed_opener=hub.open_feed, poll_can=True) for s in settings]
+        started: list[ObuDaemon] = []
+        try:
+            for d in daemons:
+                d.start()
+                started.append(d)
+            feeds = [(d, d.feed if isinstance(d.feed, HubFeed) else None) for d in daemons]
+            _say(spec.log_path, f"worker {spec.name} running: {len(daemons)} OBUs ({os.getpid()})")
+            profiler = None
+            if spec.profile_path is not None:
+                import cProfile
+
+                profiler = cProfile.Profile(time.thread_time)
+                profiler.enable()
+            while not stop.is_set() and time.monotonic() < deadline:
+                t0 = time.monotonic()
+                hub.pump()
+                for d, f in feeds:
+                    n = f.take_unread() if f is not None else None
+                    d.step(0.0, poll_bus=n is None or n > 0, frames=n)
+                stop.wait(loop.turn(t0, time.monotonic()))
+            if profiler is not None and spec.profile_path is not None:
+                profiler.disable()
+                profiler.dump_stats(spec.profile_path)
+        finally:
+            for d in started:
+                d.close()
+            hub.close()
+    if spec.stats_path is not None:
+        Path(spec.stats_path).write_text(json.dumps(loop.as_dict()) + "\n", encoding="utf-8")
+    _say(spec.log_path, f"worker {spec.name} stopped: {loop.as_dict()}")
+
+
+class _LoopStats:
+    """A worker loop's turns: every ``tick_s`` (monotonic clock) the feed and every OBU's step; a turn that takes
+    longer than ``tick_s`` is an overrun (the next starts at once, late ticks are not made up)."""
+
+    def __init__(self, tick_s: float) -> None:
+        self.tick_s = tick_s
+        self.turns = self.overruns = 0
+        self.busy_s = self.max_turn_s = 0.0
+        self._next: float | None = None
+
+    def turn(self, t0: float, t1: float) -> float:
+        """Record a turn from ``t0`` to ``t1``; the seconds to wait before the next."""
+        self.turns += 1
+        self.busy_s += t1 - t0
+        self.max_turn_s = max(self.max_turn_s, t1 - t0)
+        nxt = (self._next if self._next is not None else t0) + self.tick_s
+        if nxt <= t1:
+            self.overruns += 1
+            nxt = t1
+        self._next = nxt
+        return nxt - t1
+
+    def as_dict(self) -> dict[str, float | int]:
+        return {"tick_ms": 1e3 * self.tick_s, "turns": self.turns, "overruns": self.overruns,
+                "busy_s": round(self.busy_s, 3), "max_turn_ms": round(1e3 * self.max_turn_s, 2)}
+
+
+class WorkerProcess(DaemonProcess):
+    """A worker (:func:`worker_main`) as the :class:`~cvis.system.System` sees a daemon: spawn, ready line in its
+    log, signals, bounded stop (SIGKILL after the timeout)."""
+
+    def __init__(self, spec: WorkerSpec, ctx: SpawnContext) -> None:
+        super().__init__(spec.name, [], Path(spec.log_path), f"worker {spec.name} running")
+        self.spec = spec
+        self._ctx = ctx
+        self.process: SpawnProcess | None = None
+        self._sent_at: float | None = None
+        self._sent: int | None = None
+
+    def spawn(self) -> None:
+        if self.running:
+            raise SystemRunError(f"{self.name}: already running")
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log_start = self.log_path.stat().st_size if self.log_path.exists() else 0
+        self.expected_down = False
+        process = self._ctx.Process(target=worker_main, args=(self.spec,), name=self.name, daemon=True)
+        process.start()  # kept only once started: stop() joins it
+        self.process = process
+        self.starts += 1
+
+    @property
+    def running(self) -> bool:
+        return self.process is not None and self.process.is_alive()
+
+    @property
+    def pid(self) -> int | None:
+        return self.process.pid if self.process is not None else None
+
+    @property
+    def exitcode(self) -> int | None:
+        return self.process.exitcode if self.process is not None else None
+
+    def is_ready(self) -> bool:
+        if self.ready_text in self.log_text():
+            return True
+        if self.process is not None and not self.process.is_alive():
+            raise SystemRunError(f"{self.name} exited with code {self.process.exitcode} before it was ready "
+                                 f"(log {self.log_path}):\n{self.tail()}")
+        return False
+
+    def send(self, sig: int) -> None:
+        self.expected_down = True
+        if self.running and self.process is not None and self.process.pid is not None:
+            os.kill(self.process.pid, sig)
+            self._sent_at = time.monotonic()
+            self._sent = sig
+
+    def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 5.0) -> ExitInfo:
+        proc = self.process
+        if proc is None:
+            return ExitInfo(self.name, None, 0.0, False, signal.Signals(sig).name)
+        if proc.is_alive() and self._sent_at is None:
+            self.send(sig)
+        t0 = self._sent_at if self._sent_at is not None else time.monotonic()
+        sent = self._sent if self._sent is not None else sig
+        proc.join(max(0.0, timeout_s - (time.monotonic() - t0)))
+        killed = proc.is_alive()
+        if killed:
+            proc.kill()
+            proc.join(10.0)
+        took_s = time.monotonic() - t0
+        self._sent_at = self._sent = None
+        self.expected_down = True
+        return ExitInfo(self.name, proc.exitcode, took_s, killed, signal.Signals(sent).name)
