@@ -4,6 +4,7 @@ is a typer app holding only it, for ``cvis.cli.run(app, argv)``). The wiring is 
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 import tempfile
@@ -16,10 +17,18 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from cvis.errors import CliError
-from cvis.loadtest import CAN_RATE_RANGE_HZ, LoadTestConfig, LoadTestResult, run_loadtest, write_json
+from cvis.loadtest import (
+    CAN_RATE_RANGE_HZ,
+    LoadTestConfig,
+    LoadTestResult,
+    run_loadtest,
+    simulated_world,
+    write_json,
+)
 from cvis.loadtest import Progress as LoadProgress
 from cvis.loadtest_plots import write_plots, write_sweep_plots
 from cvis.loadtest_report import REAL_TIME_CRITERIA
+from cvis.loadtest_sumo import sumo_world
 from cvis.loadtest_sweep import parse_sizes, run_sweep
 from cvis.sim_run import SystemRunError
 
@@ -137,6 +146,10 @@ def loadtest(
     sweep: Annotated[str | None, typer.Option("--sweep", help="run these sizes in sequence, e.g. 10,50,100,200 "
                                               "(one run each; one JSON, a table, sweep.png with --plot) and report "
                                               "the largest that held real time. " + HOLDS_REAL_TIME)] = None,
+    sumo: Annotated[str | None, typer.Option("--sumo", metavar="CONFIG.sumocfg", help="SUMO co-simulation: "
+                                             "traffic, signals, loops and truth from this SUMO configuration, the "
+                                             "road database from its network; --vehicles caps the vehicles with "
+                                             "an OBU. 'example': the bundled example")] = None,
     out: Annotated[Path | None, typer.Option("--out", help="write the report (or the sweep) as JSON here")] = None,
     plot: Annotated[Path | None, typer.Option("--plot", help="write PNG plots into this directory")] = None,
     work_dir: Annotated[Path | None, typer.Option("--work-dir", help="keep the sim run and the logs here "
@@ -151,6 +164,11 @@ def loadtest(
     console = Console(stderr=True)
     if road_db is not None and not road_db.is_file():
         raise CliError(f"--road-db: no such file {road_db}")
+    if sumo is not None:
+        if sumo != "example" and not Path(sumo).is_file():
+            raise CliError(f"--sumo: no such file {sumo}")
+        if road_db is not None:
+            raise CliError("--sumo imports the road database from the SUMO network: give --sumo or --road-db")
     if sweep is not None and vehicles is not None:
         raise CliError("give --vehicles or --sweep, not both")
     if vehicles is not None and not 1 <= vehicles <= 5000:
@@ -192,8 +210,9 @@ def loadtest(
             def say(message: str) -> None:
                 console.print(message)
 
+            world = simulated_world if sumo is None else sumo_world(sumo)
             if sizes is None:
-                result: LoadTestResult = run_loadtest(cfg, on_progress, say)
+                result: LoadTestResult = run_loadtest(cfg, on_progress, say, world=world)
             else:
                 def on_start(k: int, of: int, n: int) -> None:
                     bar.reset(task, total=duration, info="starting")
@@ -211,7 +230,7 @@ def loadtest(
                                       f"{_f(row['obu_cpu_ms_per_sim_s'], ' ms', 2)} CPU per sim s per OBU)")
 
                 swept = run_sweep(sizes, cfg, on_start=on_start, on_done=on_done, on_progress=on_progress,
-                                  on_message=say)
+                                  on_message=say, run=functools.partial(run_loadtest, world=world))
     except ValueError as exc:
         raise CliError(str(exc)) from None
     except SystemRunError as exc:
