@@ -31,39 +31,52 @@ Assumptions (stated, each a :class:`MapAidConfig` value)
 * **Or the offset as a filter state** (``lane_model="gauss_markov"``): the driver's offset in the lane is the
   reckoner's Gauss-Markov state (:meth:`obu.reckoning.ekf.Reckoner.update_lane_keeping`: stationary sigma
   ``hypot(lane_keeping_sigma_m, map_sigma_m)``, correlation time ``weaving_corr_s``, white part
-  ``lane_white_sigma_m``), restarted whenever the previous check did not apply a measurement (a manoeuvre, a
-  suspension, off the lanes, a rejection, a loop fix). The exact treatment of correlated measurement noise rather
-  than its white approximation; measured on the paper's lane-change and turning rows (``cvis eval paper``, seeds
-  0-2) it is no better than the inflation (lane-change MAE y 0.117 / 0.116 m against 0.102 / 0.108 m with perfect
-  / realistic sensors): what limits both is the driver's wander itself (the aiding cannot tell where in the lane
-  the car is better than the SDLP, and the reckoner's own noise model, made for real roads, trusts the map over
-  its 100 m drift). So the inflation stays the default.
+  ``lane_white_sigma_m``), restarted whenever the previous check did not apply a measurement. The exact treatment of
+  correlated measurement noise; measured on the paper's lane-change and turning rows (``cvis eval paper``, seeds
+  0-2) no better than the inflation (lane-change MAE y 0.117 / 0.116 m against 0.102 / 0.108 m with perfect /
+  realistic sensors): what limits both is the driver's wander itself. So the inflation stays the default.
 * **Map accuracy**: the lane centre lines are known to ``map_sigma_m`` (0.1 m, relative accuracy of a surveyed
   lane-level map) and their headings to ``map_heading_sigma_rad``; added to each measurement's variance (not
   inflated: a survey error is even more correlated, but 0.1 m is well below the weaving).
 * **Where it applies**: on a section only (inside an intersection box the path is a driver's choice, not a lane:
-  suspended), with the lane resolved (matcher confidence >= ``min_lane_confidence`` and the 1-sigma across the
-  road <= ``max_sigma_across_m``, so that the constraint does not lock onto a neighbour lane), and gated
-  (Mahalanobis distance <= ``gate_mahalanobis``; a rejected measurement suspends the aiding like a manoeuvre).
+  suspended), gated (Mahalanobis distance <= ``gate_mahalanobis``; a rejection suspends the aiding like a manoeuvre
+  and widens the pose covariance), and the lateral measurement only on a **resolved** lane: matcher posterior >=
+  ``min_lane_probability``, 1-sigma across <= ``max_sigma_across_m``, and the honest lane-keeping posterior
+  (:func:`lane_keeping_posterior`: the reckoned offset with the full sigma across, not the matcher's capped one)
+  >= ``lane_resolve_probability``. A lateral measurement on the wrong lane is worse than none (the filter becomes
+  confident in it and learns a wrong steering offset). Unresolved, the aider measures **the heading only**
+  (``heading_when_unresolved``: parallel to the lanes, true of every lane), which keeps learning the steering offset
+  and says nothing about which lane.
 
 Lane changes (and other manoeuvres) must not be pulled back to the old lane. Every ``check_period_s`` the aider
 compares the reckoned pose with the matched lane: a **manoeuvre** is a heading against the lane that departs from
 the lane-keeping reference by more than ``manoeuvre_heading_rad`` (a 3.5 m change over 3-6 s reaches 0.05-0.15 rad;
 lane keeping stays within ~0.01 rad), a yaw rate against the road beyond ``manoeuvre_yaw_rate_rps``, or the matcher
-switching lanes. The lane-keeping reference is a slow average (``heading_ref_s``) of the heading against the lane
-outside manoeuvres; after a loop fix it starts at zero (the fix set the body parallel to the lane), never at the
-first heading seen (which may be that of a lane change in progress: every later check would then differ from it and
-the manoeuvre would never end). The aiding is suspended until ``settle_s`` after the last check that saw a
-manoeuvre (one episode, however often it re-triggers while settling): the change is reckoned from the steering
-alone (accurate over seconds), and the constraint resumes on the nearest lane, whichever the vehicle ends in.
+switching lanes. The reference is a slow average (``heading_ref_s``) of the heading against the lane outside
+manoeuvres; after a loop fix it is zero (lane keeping is parallel to the lane), never the first heading seen (which
+may be that of a lane change in progress).
 
-A manoeuvre also ends when it has the signature of a **completed lane change**, told from heading drift by the
-lateral displacement against the lane rather than by the heading alone: moved at least ``lane_change_fraction`` of
-a lane width across since the episode began, yaw rate back within lane keeping, heading against the lane steady
-(range <= ``steady_heading_rad`` over ``steady_s``). The heading left against the lane is then the reckoning's own
-error (a fix made during the change, an unlearned steering offset): the reference is re-based on it and the
-lateral measurement corrects it. A manoeuvre lasting beyond ``max_manoeuvre_s`` is drift, not a manoeuvre, and is
-treated the same way.
+How a manoeuvre **ends** depends on whether that reference can be trusted over it. The reckoned heading drifts at
+the unlearned yaw-rate bias, whose 1-sigma the reckoner knows (:meth:`obu.reckoning.ekf.Reckoner.learned`): since
+the last confirmation (applied measurement or fix) it may have moved the heading by ``bias_drift_sigmas`` sigma.
+**Trusted** (that drift below ``manoeuvre_heading_rad``, the heading 1-sigma at the confirmation below
+``trusted_heading_sigma_rad``): suspended until ``settle_s`` after the last check that saw a manoeuvre (the change
+is reckoned from the steering, accurate over seconds). **Not trusted** (just after the first fix, before lane
+keeping has taught the steering offset; or a fix with a widened heading, taken turning or changing lanes, which
+starts an episode at once): the heading no longer tells a change from drift (a change may look over while under
+way, a finished one under way forever). The episode ends only on evidence of lane keeping: ``min_lane_change_s``
+since it began, ``settle_s`` since the last yaw-rate or lane-switch trigger, the yaw rate against the road
+**quiet** over ``steady_s`` (within ``quiet_yaw_rate_rps`` of its mean, the mean within
+``quiet_mean_yaw_rate_rps``: a bias is constant, a change turns). What is left against the lane is the reckoning's
+error: the reference is re-based and the next update **re-estimates the heading** (parallel to the lane). A gate
+rejection of that means the filter was overconfident: its heading covariance is widened to cover the innovation,
+its position covariance by half that heading error times the distance since the last confirmation (a drift grown
+from zero), and it is applied; through the filter's correlations it also corrects the position across. The lane is
+then resolved (or not) as above. Beyond ``max_manoeuvre_s`` a manoeuvre is drift, and ends the same way.
+
+Back on a section after an intersection the episode that starts (still turning out of the box) needs no
+``min_lane_change_s``; while it lasts, a lane the map resolves by itself (e.g. the only one) gets one lateral
+measurement with the band's spread (``width / sqrt(12)``): the bumper is in it, not yet on its centre.
 """
 
 from __future__ import annotations
@@ -75,13 +88,13 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from obu.matching import MapMatcher
+from obu.matching import MapMatcher, MatchResult
 from obu.reckoning.ekf import Reckoner
-from obu.reckoning.types import wrap_angle_rad
+from obu.reckoning.types import FixResult, ReckonedState, YawSource, wrap_angle_rad
 from obu.vehicle import VehicleGeometry
 from road_db.index import RoadIndex
 
-__all__ = ["AidOutcome", "MapAidConfig", "MapAider"]
+__all__ = ["AidOutcome", "MapAidConfig", "MapAider", "lane_keeping_posterior"]
 
 
 class MapAidConfig(BaseModel):
@@ -108,6 +121,9 @@ class MapAidConfig(BaseModel):
     map_heading_sigma_rad: float = Field(default=0.003, ge=0.0, le=0.5)
     min_lane_probability: float = Field(default=0.9, ge=0.0, le=1.0, description="matcher's lane posterior")
     max_sigma_across_m: float = Field(default=3.5, gt=0.0, description="lane not resolved beyond: no aiding")
+    lane_resolve_probability: float = Field(default=0.95, ge=0.5, le=1.0,
+                                            description="lane-keeping posterior of the lane for a lateral update")
+    heading_when_unresolved: bool = Field(default=True, description="lane not resolved: measure the heading only")
     gate_mahalanobis: float = Field(default=3.0, gt=0.0)
     reject_inflation_m: float = Field(default=0.3, ge=0.0, le=10.0, description="pose sigma added on a rejection")
     reject_inflation_rad: float = Field(default=0.02, ge=0.0, le=1.0, description="heading sigma added on one")
@@ -117,17 +133,23 @@ class MapAidConfig(BaseModel):
     heading_ref_s: float = Field(default=6.0, gt=0.0, description="time constant of the lane-keeping heading")
     settle_s: float = Field(default=1.0, ge=0.0, le=60.0, description="suspended this long after a manoeuvre")
     max_manoeuvre_s: float = Field(default=8.0, gt=0.0, description="longer: drift, not a manoeuvre (resume)")
-    lane_change_fraction: float = Field(default=0.85, gt=0.0, le=2.0,
-                                        description="moved this many lane widths across: a lane change")
-    steady_s: float = Field(default=1.0, gt=0.0, le=10.0, description="heading steady this long: manoeuvre over")
-    steady_heading_rad: float = Field(default=0.02, gt=0.0, le=0.5, description="range of a steady heading")
+    bias_drift_sigmas: float = Field(default=2.0, gt=0.0, le=10.0,
+                                     description="heading drift the unlearned yaw-rate bias may cause, in sigmas")
+    trusted_heading_sigma_rad: float = Field(default=0.03, gt=0.0, le=1.0,
+                                             description="heading 1-sigma at the reference beyond: not trusted")
+    min_lane_change_s: float = Field(default=4.0, ge=0.0, le=30.0,
+                                     description="untrusted reference: a manoeuvre lasts at least this long")
+    steady_s: float = Field(default=1.0, gt=0.0, le=10.0, description="yaw rate quiet this long: manoeuvre over")
+    quiet_yaw_rate_rps: float = Field(default=0.03, gt=0.0, le=1.0, description="within this of its mean")
+    quiet_mean_yaw_rate_rps: float = Field(default=0.04, gt=0.0, le=1.0, description="mean within this (bias)")
 
 
 @dataclass(frozen=True, slots=True)
 class AidOutcome:
-    """What one check did: ``kind`` is ``applied``, ``rejected`` (gate), ``manoeuvre``, ``suspended``,
-    ``unavailable`` (off a section, lane not resolved), ``slow`` or ``waiting`` (not due yet); the innovations
-    (measured minus predicted, NaN when not computed) are the lateral offset (m) and heading (rad)."""
+    """What one check did: ``kind`` is ``applied`` (lateral, with the heading when measured), ``heading`` (the
+    heading only: lane not resolved, or re-estimated after a manoeuvre), ``rejected`` (gate), ``manoeuvre``,
+    ``suspended``, ``unavailable`` (off a section, lane not resolved), ``slow`` or ``waiting`` (not due yet); the
+    innovations (measured minus predicted, NaN when not computed) are the lateral offset (m) and heading (rad)."""
 
     t_ns: int
     kind: str
@@ -141,6 +163,24 @@ def _inflation(dt_s: float, corr_s: float) -> float:
     return (1.0 + rho) / (1.0 - rho)
 
 
+def lane_keeping_posterior(index: RoadIndex, m: MatchResult, spread_m: float) -> tuple[str | None, float]:
+    """The most probable lane for a driver keeping some lane, and its posterior: lane ``k`` (of those existing at
+    ``m.s_m``) weighs ``exp(-(offset - centre_k)^2 / (2 (sigma_across^2 + spread^2)))``, ``offset`` the reckoned
+    offset from the reference line (m, left +), ``sigma_across`` the match's full 1-sigma across the road and
+    ``spread_m`` the driver's and the map's own spread about a lane centre. ``(None, 0)`` off the lanes."""
+    if m.section_id is None or m.s_m is None or m.offset_m is None or m.in_intersection:
+        return None, 0.0
+    lanes = index.lanes_at(m.section_id, m.s_m)
+    if not lanes:
+        return None, 0.0
+    var = m.sigma_across_m**2 + spread_m**2
+    logw = [-((m.offset_m - ln.centre_offset_m) ** 2) / (2.0 * var) for ln in lanes]
+    top = max(logw)
+    w = [math.exp(v - top) for v in logw]
+    k = max(range(len(lanes)), key=lambda i: w[i])
+    return lanes[k].id, w[k] / sum(w)
+
+
 class MapAider:
     """Lane-keeping pseudo-measurements for one vehicle's reckoner (see the module docstring)."""
 
@@ -152,22 +192,31 @@ class MapAider:
         self._check_ns = round(cfg.check_period_s * 1e9)
         self._update_ns = round(cfg.update_period_s * 1e9)
         self._settle_ns = round(cfg.settle_s * 1e9)
-        self._next_check_ns = -1
-        self._last_check_ns = -1
+        self._steady_ns = round(cfg.steady_s * 1e9)
+        self._min_lc_ns = round(cfg.min_lane_change_s * 1e9)
+        self._max_manoeuvre_ns = round(cfg.max_manoeuvre_s * 1e9)
+        self._spread_m = math.hypot(cfg.lane_keeping_sigma_m, cfg.map_sigma_m)
+        self._next_check_ns = self._last_check_ns = -1
         self._last_update_ns: int | None = None
         self._last_update_dist_m = -math.inf
         self._suspended_until_ns = -1
         self._last_lane: tuple[str, str] | None = None
         self._dh_ref: float | None = None
-        self._manoeuvre_start_ns = -1
-        self._manoeuvre_offset0_m = math.nan
-        self._steady_ns = round(cfg.steady_s * 1e9)
-        self._recent_dh: deque[tuple[int, float]] = deque()
-        self._max_manoeuvre_ns = round(cfg.max_manoeuvre_s * 1e9)
+        self._episode_ns = -1  # start of the manoeuvre under way (-1: none)
+        self._hard_ns = -1  # its last yaw-rate or lane-switch trigger
+        self._calm_ns = -1  # settle_s after its last trigger
+        self._exit = False  # back on a section after an intersection (or off the map), heading not yet confirmed
+        self._exit_episode = False  # the episode under way began there (turning out of the intersection)
+        self._band_done = False  # the lane band measurement of that exit was made
+        self._ref_ns = -1  # when the heading reference was last confirmed (a measurement applied, a fix)
+        self._ref_dist_m = 0.0
+        self._ref_heading_sigma_rad = 0.0
+        self._reestimate = False  # the next update measures the heading (after an untrusted manoeuvre)
+        self._recent_yaw: deque[tuple[int, float]] = deque()
         self._lane_kept = False  # gauss_markov: the last check applied a measurement (the offset state is current)
         self.counters: dict[str, int] = dict.fromkeys(
             ("aid_checks", "aid_applied", "aid_rejected", "aid_manoeuvres", "aid_unavailable", "aid_drift_resumes",
-             "aid_lane_changes"), 0)
+             "aid_lane_changes", "aid_heading_only", "aid_unresolved", "aid_reestimate_widened", "aid_band"), 0)
 
     def reset(self) -> None:
         """Forget the timing and manoeuvre state (e.g. after a loop fix moved the pose)."""
@@ -176,33 +225,114 @@ class MapAider:
         # first heading seen instead would take a lane change in progress for lane keeping)
         self._dh_ref = 0.0
         self._suspended_until_ns = -1
-        self._manoeuvre_start_ns = -1
-        self._recent_dh.clear()
+        self._episode_ns = -1
+        self._ref_ns = -1  # confirmed at the next check (the fix's time is not known here: now is later)
+        self._reestimate = False
+        self._recent_yaw.clear()
         self._lane_kept = False
 
     @property
     def suspended(self) -> bool:
         """True while a manoeuvre (or a rejected measurement) holds the aiding off (as of the last check)."""
-        return self._last_check_ns < self._suspended_until_ns
+        return self._last_check_ns < self._suspended_until_ns or self._episode_ns >= 0
 
-    def _lane_change_complete(self, t_ns: int, offset_m: float, lane_id: str, abs_yaw_rate_rps: float) -> bool:
-        """True when the manoeuvre under way has the signature of a completed lane change: the bumper moved at
-        least ``lane_change_fraction`` of the lane width across the road since the manoeuvre began, the yaw rate
-        against the road is back within lane keeping, and the heading against the lane has stayed within
-        ``steady_heading_rad`` for ``steady_s`` (a heading still swinging back is a change not yet finished)."""
-        cfg = self.config
-        if self._manoeuvre_start_ns < 0 or not math.isfinite(self._manoeuvre_offset0_m):
-            return False
-        if abs_yaw_rate_rps > 0.5 * cfg.manoeuvre_yaw_rate_rps:
-            return False
-        width_m = self.index.lane(lane_id).width_m
-        if abs(offset_m - self._manoeuvre_offset0_m) < cfg.lane_change_fraction * width_m:
-            return False
-        recent = self._recent_dh
+    # -- manoeuvres ------------------------------------------------------------------------------------------------
+    def _bias_drift_rad(self, reckoner: Reckoner, st: ReckonedState) -> float:
+        """How far (``bias_drift_sigmas`` sigma) the unlearned yaw-rate bias may have moved the heading since the
+        reference was last confirmed, rad: a steering offset per metre driven, a gyro bias per second."""
+        lp = reckoner.learned()
+        per_m = lp.sigma_steering_offset_rad / self.geometry.wheelbase_m * max(st.distance_m - self._ref_dist_m, 0.0)
+        per_s = lp.sigma_yaw_rate_bias_rps * max(st.t_ns - self._ref_ns, 0) * 1e-9
+        source = reckoner.config.yaw_source
+        drift = per_m if source is YawSource.STEERING else per_s if source is YawSource.GYRO else min(per_m, per_s)
+        return self.config.bias_drift_sigmas * drift
+
+    def _quiet(self, t_ns: int) -> bool:
+        """The yaw rate against the road has been steady and small over the last ``steady_s``."""
+        cfg, recent = self.config, self._recent_yaw
         if not recent or t_ns - recent[0][0] < self._steady_ns - self._check_ns // 2:
             return False
         values = [v for _, v in recent]
-        return max(values) - min(values) <= cfg.steady_heading_rad
+        mean = sum(values) / len(values)
+        return abs(mean) <= cfg.quiet_mean_yaw_rate_rps and max(abs(v - mean) for v in values) <= cfg.quiet_yaw_rate_rps
+
+    def _episode(self, reckoner: Reckoner, st: ReckonedState, dh: float, triggered: bool, hard: bool) -> bool:
+        """Advance the manoeuvre episode at the current check; True while it holds the aiding off."""
+        t = st.t_ns
+        cfg = self.config
+        if self._episode_ns < 0:
+            if not triggered:
+                return False
+            self._episode_ns = self._hard_ns = t
+            self._exit_episode = self._exit
+        if hard:
+            self._hard_ns = t
+        if triggered:  # suspended until settle_s after the last check that saw a manoeuvre
+            self._calm_ns = t + self._settle_ns
+        calm = not triggered and t >= self._calm_ns
+        drift = t - self._episode_ns > self._max_manoeuvre_ns
+        if (not drift and self._ref_heading_sigma_rad <= cfg.trusted_heading_sigma_rad
+                and self._bias_drift_rad(reckoner, st) <= cfg.manoeuvre_heading_rad):
+            if not calm:  # trusted reference: the episode is over once calm
+                self._suspended_until_ns = max(self._suspended_until_ns, self._calm_ns)
+                return True
+            self._episode_ns = -1
+            return False
+        # (turning out of an intersection is no lane change: it is over when the yaw rate is)
+        min_ns = 0 if self._exit_episode else self._min_lc_ns
+        over = self._quiet(t) and t - self._episode_ns >= min_ns and t - self._hard_ns >= self._settle_ns
+        if not (over or drift):
+            return True
+        # back to lane keeping (or drifting, not manoeuvring): what is left against the lane is the reckoning's
+        # own error. Re-base the reference on it and measure the heading at the next update
+        self.counters["aid_drift_resumes" if drift and not over else "aid_lane_changes"] += 1
+        self._dh_ref, self._reestimate = dh, True
+        self._episode_ns = self._suspended_until_ns = -1
+        return False
+
+    # -- measurements ------------------------------------------------------------------------------------------------
+    def _heading_update(self, reckoner: Reckoner, st: ReckonedState, at: tuple[float, float, float, float],
+                        sigma_rad: float, widen: bool) -> FixResult:
+        """"The body is parallel to the lane" (heading only); ``widen``: on a gate rejection widen the covariance to
+        cover the innovation and apply (see the module docstring)."""
+        cx, cy, road_h, body_h = at
+        gate = self.config.gate_mahalanobis
+        res = reckoner.update_pose(st.t_ns, cx, cy, road_h, heading_rad=body_h, sigma_heading_rad=sigma_rad,
+                                   gate_mahalanobis=gate)
+        if res.applied or not widen or not math.isfinite(res.innovation_heading_rad):
+            return res
+        self.counters["aid_reestimate_widened"] += 1
+        nu = abs(res.innovation_heading_rad)
+        add_h2 = (nu / (0.8 * gate)) ** 2 - st.cov_xy_h[8] - sigma_rad**2
+        dist_m = max(st.distance_m - self._ref_dist_m, 0.0)
+        reckoner.add_pose_noise(sigma_xy_m=0.5 * nu * dist_m, sigma_heading_rad=math.sqrt(max(add_h2, 0.0)))
+        return reckoner.update_pose(st.t_ns, cx, cy, road_h, heading_rad=body_h, sigma_heading_rad=sigma_rad,
+                                    gate_mahalanobis=gate)
+
+    def _band_update(self, reckoner: Reckoner, st: ReckonedState, m: MatchResult) -> None:
+        """Turning out of an intersection into a lane the map resolves by itself (e.g. the only lane): the bumper
+        is somewhere in that lane, not yet on its centre. One measurement with the band's own spread, uniform over
+        the lane width (``width / sqrt(12)``), so that the across uncertainty grown in the box does not wait for
+        the turn to end."""
+        if m.lane_id is None or m.lateral_offset_m is None or m.road_heading_rad is None:
+            return
+        width_m = self.index.lane(m.lane_id).width_m
+        band_m = math.hypot(width_m / math.sqrt(12.0), self.config.map_sigma_m)
+        lane, posterior = lane_keeping_posterior(self.index, m, band_m)
+        if lane != m.lane_id or posterior < self.config.lane_resolve_probability or m.sigma_across_m <= band_m:
+            return
+        self._band_done = True
+        off, road_h = m.lateral_offset_m, m.road_heading_rad
+        bx, by = st.front_bumper_xy(self.geometry)
+        res = reckoner.update_pose(st.t_ns, bx + off * math.sin(road_h), by - off * math.cos(road_h), road_h,
+                                   sigma_across_m=band_m, gate_mahalanobis=self.config.gate_mahalanobis)
+        if res.applied:
+            self.counters["aid_band"] += 1
+
+    def _confirmed(self, st: ReckonedState) -> None:
+        self._ref_ns = st.t_ns
+        self._ref_dist_m = st.distance_m
+        self._ref_heading_sigma_rad = math.sqrt(max(st.cov_xy_h[8], 0.0))
 
     def step(self, reckoner: Reckoner, matcher: MapMatcher) -> AidOutcome | None:
         """Check (every ``check_period_s`` of reckoner time) and apply a pseudo-measurement when due. Call after
@@ -216,6 +346,11 @@ class MapAider:
         dt_check_s = (t - self._last_check_ns) * 1e-9 if self._last_check_ns >= 0 else 0.0
         self._next_check_ns = t + self._check_ns
         self._last_check_ns = t
+        if self._ref_ns < 0:  # the first check after a fix
+            self._confirmed(st)
+            if self._ref_heading_sigma_rad > self.config.trusted_heading_sigma_rad:
+                # taken turning or changing lanes (the fix's heading widened): a manoeuvre under way
+                self._episode_ns = self._hard_ns = t
         cfg = self.config
         self.counters["aid_checks"] += 1
         speed = abs(st.speed_mps)
@@ -225,9 +360,9 @@ class MapAider:
         if (m.off_map or m.in_intersection or m.section_id is None or m.s_m is None or m.lane_id is None
                 or m.lateral_offset_m is None or m.road_heading_rad is None):
             self.counters["aid_unavailable"] += 1
-            self._last_lane = None
-            self._dh_ref = None
-            self._recent_dh.clear()
+            self._last_lane, self._dh_ref, self._episode_ns = None, None, -1
+            self._exit, self._band_done = True, False
+            self._recent_yaw.clear()
             self._lane_kept = False
             return AidOutcome(t, "unavailable")
         line = self.index.polyline(m.section_id)
@@ -247,45 +382,46 @@ class MapAider:
         self._last_lane = lane_key
         if self._dh_ref is None:
             self._dh_ref = dh
-        manoeuvre = (abs(dh - self._dh_ref) > cfg.manoeuvre_heading_rad or abs(r_rel) > cfg.manoeuvre_yaw_rate_rps
-                     or switched)
-        self._recent_dh.append((t, dh))
-        while self._recent_dh and self._recent_dh[0][0] < t - self._steady_ns:
-            self._recent_dh.popleft()
-        offset_m = m.offset_m if m.offset_m is not None else off
-        if manoeuvre and self._manoeuvre_start_ns < 0:  # a new episode (not one still settling)
-            self._manoeuvre_start_ns = t
-            self._manoeuvre_offset0_m = offset_m
-        if manoeuvre and not switched and self._lane_change_complete(t, offset_m, m.lane_id, abs(r_rel)):
-            # moved about a lane width across and now steady again: the lane change is over, the vehicle is in
-            # SOME lane (the nearest one). A heading against the lane that remains is the reckoning's heading error
-            # (e.g. a fix made during the change, an unlearned steering offset): re-baseline and aid again
-            self.counters["aid_lane_changes"] += 1
-            self._dh_ref = dh
-            self._suspended_until_ns = min(self._suspended_until_ns, t)
-            manoeuvre = False
-        if manoeuvre and t - self._manoeuvre_start_ns > self._max_manoeuvre_ns:
-            # no lane change lasts this long: what looks like one is the reckoning drifting against the lane (e.g.
-            # a steering offset learned wrong), which is what the map measurement is for: re-baseline and apply
-            self.counters["aid_drift_resumes"] += 1
-            self._dh_ref = dh
-            self._suspended_until_ns = -1
-            manoeuvre = False
-        if manoeuvre:
-            self.counters["aid_manoeuvres"] += 1
-            self._suspended_until_ns = t + self._settle_ns
+        self._recent_yaw.append((t, r_rel))
+        while self._recent_yaw and self._recent_yaw[0][0] < t - self._steady_ns - self._check_ns:
+            self._recent_yaw.popleft()
+        hard = abs(r_rel) > cfg.manoeuvre_yaw_rate_rps or switched
+        triggered = hard or abs(dh - self._dh_ref) > cfg.manoeuvre_heading_rad
+        if self._episode(reckoner, st, dh, triggered, hard):
             self._lane_kept = False
-            return AidOutcome(t, "manoeuvre", -off, dh)
+            if self._exit_episode and not self._band_done:
+                self._band_update(reckoner, st, m)
+            if triggered:
+                self.counters["aid_manoeuvres"] += 1
+                return AidOutcome(t, "manoeuvre", -off, dh)
+            return AidOutcome(t, "suspended", -off, dh)
         if t < self._suspended_until_ns:
             self._lane_kept = False
             return AidOutcome(t, "suspended", -off, dh)
-        self._manoeuvre_start_ns = -1  # settled: the episode is over
         self._dh_ref += (dh - self._dh_ref) * min(1.0, dt_check_s / cfg.heading_ref_s)
-        probability = dict(m.lane_probabilities).get(m.lane_id, 0.0)
+        return self._update(reckoner, matcher, st, m, speed, body_h, dh)
+
+    def _resolved(self, m: MatchResult) -> bool:
+        """The matched lane is resolved for a lateral measurement (see the module docstring)."""
+        cfg = self.config
+        probability = dict(m.lane_probabilities).get(m.lane_id or "", 0.0)
         if m.sigma_across_m > cfg.max_sigma_across_m or probability < cfg.min_lane_probability:
-            self.counters["aid_unavailable"] += 1
-            self._lane_kept = False
-            return AidOutcome(t, "unavailable", -off, dh)
+            return False
+        lane, posterior = lane_keeping_posterior(self.index, m, self._spread_m)
+        return lane == m.lane_id and posterior >= cfg.lane_resolve_probability
+
+    def _update(self, reckoner: Reckoner, matcher: MapMatcher, st: ReckonedState, m: MatchResult, speed: float,
+                body_h: float, dh: float) -> AidOutcome:
+        cfg = self.config
+        t = st.t_ns
+        off = m.lateral_offset_m or 0.0
+        resolved = self._resolved(m)
+        if not resolved:
+            self.counters["aid_unresolved"] += 1
+            if not (cfg.heading_when_unresolved or self._reestimate):
+                self.counters["aid_unavailable"] += 1
+                self._lane_kept = False
+                return AidOutcome(t, "unavailable", -off, dh)
         last = self._last_update_ns
         if last is not None and (t - last < self._update_ns or st.distance_m - self._last_update_dist_m
                                  < cfg.min_distance_m):
@@ -294,16 +430,40 @@ class MapAider:
         sig_lat = math.sqrt(cfg.lane_keeping_sigma_m**2 * _inflation(dt_s, cfg.weaving_corr_s) + cfg.map_sigma_m**2)
         sig_hw = min(max(cfg.weaving_speed_sigma_mps / speed, cfg.min_heading_sigma_rad), cfg.max_heading_sigma_rad)
         sig_head = math.sqrt(sig_hw**2 * _inflation(dt_s, cfg.heading_corr_s) + cfg.map_heading_sigma_rad**2)
-        road_h = m.road_heading_rad
+        road_h = m.road_heading_rad if m.road_heading_rad is not None else body_h
         bx, by = st.front_bumper_xy(self.geometry)
         # the lane centre point nearest the bumper: back across the road by the lateral offset
         cx, cy = bx + off * math.sin(road_h), by - off * math.cos(road_h)
+        if self._reestimate or not resolved:
+            widen = self._reestimate
+            res = self._heading_update(reckoner, st, (cx, cy, road_h, body_h), sig_head, widen)
+            self._lane_kept = False
+            if not res.applied:
+                return self._rejected(reckoner, res)
+            self._reestimate = False
+            self._done(reckoner, "aid_heading_only")
+            new = reckoner.state()
+            if new is None:
+                return AidOutcome(t, "heading", math.nan, res.innovation_heading_rad)
+            if widen:  # the reference follows the re-estimated heading
+                self._dh_ref = wrap_angle_rad(body_h - new.heading_rad)
+            # the correction may have moved the pose across into another lane: that is no lane switch of the car
+            st, m = new, matcher.match(new, self.geometry)
+            if m.section_id is not None and m.lane_id is not None and not m.in_intersection:
+                self._last_lane = (m.section_id, m.lane_id)
+            if not resolved:
+                return AidOutcome(t, "heading", math.nan, res.innovation_heading_rad)
+            # re-estimated on a resolved lane: is it still resolved now?
+            if not self._resolved(m) or m.lateral_offset_m is None or m.road_heading_rad is None:
+                return AidOutcome(t, "heading", math.nan, res.innovation_heading_rad)
+            off, road_h = m.lateral_offset_m, m.road_heading_rad
+            bx, by = st.front_bumper_xy(self.geometry)
+            cx, cy = bx + off * math.sin(road_h), by - off * math.cos(road_h)
         if cfg.lane_model == "gauss_markov" and not cfg.use_heading:
             # the driver's offset in the lane is the filter's Gauss-Markov state: lane keeping + map error as its
             # stationary sigma, correlation weaving_corr_s; started afresh unless the last check applied one
             res = reckoner.update_lane_keeping(
-                t, cx, cy, road_h, sigma_m=cfg.lane_white_sigma_m,
-                offset_sigma_m=math.hypot(cfg.lane_keeping_sigma_m, cfg.map_sigma_m),
+                t, cx, cy, road_h, sigma_m=cfg.lane_white_sigma_m, offset_sigma_m=self._spread_m,
                 offset_corr_s=cfg.weaving_corr_s, restart=not self._lane_kept, gate_mahalanobis=cfg.gate_mahalanobis)
         else:
             res = reckoner.update_pose(t, cx, cy, road_h, sigma_across_m=sig_lat,
@@ -311,17 +471,28 @@ class MapAider:
                                        sigma_heading_rad=sig_head if cfg.use_heading else None,
                                        gate_mahalanobis=cfg.gate_mahalanobis)
         if not res.applied:
-            # the reckoning contradicts a lane-keeping driver: a manoeuvre the checks missed, or a covariance too
-            # small for the real error (e.g. a loop passed while still turning, against the fix's parallel-heading
-            # assumption). Suspend for a while and widen the pose covariance, so that if the lane keeping goes on,
-            # the next measurement can pull the pose back.
-            self.counters["aid_rejected"] += 1
-            self._suspended_until_ns = t + self._settle_ns
-            reckoner.add_pose_noise(sigma_xy_m=cfg.reject_inflation_m, sigma_heading_rad=cfg.reject_inflation_rad)
-            self._lane_kept = False
-            return AidOutcome(t, "rejected", res.innovation_across_m, res.innovation_heading_rad)
-        self.counters["aid_applied"] += 1
+            return self._rejected(reckoner, res)
         self._lane_kept = True
-        self._last_update_ns = t
-        self._last_update_dist_m = st.distance_m
+        self._done(reckoner, "aid_applied")
         return AidOutcome(t, "applied", res.innovation_across_m, res.innovation_heading_rad)
+
+    def _done(self, reckoner: Reckoner, counter: str) -> None:
+        self.counters[counter] += 1
+        self._exit = False
+        st = reckoner.state()
+        if st is not None:
+            self._last_update_ns = st.t_ns
+            self._last_update_dist_m = st.distance_m
+            self._confirmed(st)
+
+    def _rejected(self, reckoner: Reckoner, res: FixResult) -> AidOutcome:
+        """The reckoning contradicts a lane-keeping driver: a manoeuvre the checks missed, or a covariance too small
+        for the real error (e.g. a loop passed while still turning, against the fix's parallel-heading assumption).
+        Suspend for a while and widen the pose covariance, so that if the lane keeping goes on, the next
+        measurement can pull the pose back."""
+        cfg = self.config
+        self.counters["aid_rejected"] += 1
+        self._suspended_until_ns = reckoner.t_ns + self._settle_ns
+        reckoner.add_pose_noise(sigma_xy_m=cfg.reject_inflation_m, sigma_heading_rad=cfg.reject_inflation_rad)
+        self._lane_kept = False
+        return AidOutcome(reckoner.t_ns, "rejected", res.innovation_across_m, res.innovation_heading_rad)
