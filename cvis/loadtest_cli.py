@@ -80,8 +80,8 @@ def report_table(report: dict[str, Any]) -> Table:
     t.add_row("positions published / received (loss)",
               f"{pos['published']} / {pos['received']} ({_f(pos['loss_pct'], ' %', 3)})")
     for name, p in report["processes"].items():
-        t.add_row(f"{name}{' (' + str(p['obus']) + ' OBUs)' if p['obus'] else ''}: CPU, RSS",
-                  f"{_f(p['cpu_pct'], ' %', 1)}, {_f(p['rss_max_mb'], ' MB', 0)}")
+        t.add_row(f"{name}{' (' + str(p['obus']) + ' OBUs)' if p['obus'] else ''}: CPU during the run, RSS",
+                  f"{_f(p.get('run_cpu_pct') or p['cpu_pct'], ' %', 1)}, {_f(p['rss_max_mb'], ' MB', 0)}")
     rt = report["realtime"]
     t.add_row("OBU cost: CPU ms per simulated s per OBU (workers)", _f(rt["obu_cpu_ms_per_sim_s"], " ms", 2))
     t.add_row("CPU cores used by all processes during the run", _f(rt["cpu_cores_used"], "", 2))

@@ -46,7 +46,7 @@ from obu.association import (
     rival_window_s,
 )
 from obu.association_paths import PathSet, loop_paths
-from obu.fixes import FixError, build_fix, check_message
+from obu.fixes import FixError, HeadingEvidence, build_fix, check_message, heading_evidence, yaw_bias_sigma_rps
 from obu.reckoning.ekf import Reckoner
 from obu.reckoning.paper import PaperReckoner
 from obu.reckoning.types import FixResult, LoopFix, ReckonedState, wrap_angle_rad
@@ -398,6 +398,19 @@ class AssociationQueue:
         )
         return Candidate(msg, fix, predicted, lane.width_m, others, odometry)
 
+    def _heading_evidence(self, msg: CalibrationMessage, speed: float | None) -> HeadingEvidence | None:
+        """Before the first fix: evidence from the reckoned heading's recent history that the car is not parallel
+        to the lane at the loop (a lane change in progress: :func:`obu.fixes.heading_evidence`), else None."""
+        rk = self.reckoner
+        if not isinstance(rk, Reckoner) or rk.initialised or speed is None or speed <= 0.5:
+            return None
+        lp = rk.learned()
+        lever_m = self.geometry.wheelbase_m + self.geometry.front_overhang_m
+        bias = yaw_bias_sigma_rps(rk.config.yaw_source, speed, self.geometry.wheelbase_m,
+                                  lp.sigma_steering_offset_rad, lp.sigma_yaw_rate_bias_rps)
+        return heading_evidence(rk.state_at, msg.actuate_time_ns, bias, self.config.fixes,
+                                on_section_s=(msg.zone.start_s_m - lever_m) / speed)
+
     def _decide(self, group: list[_Pending], unsettled: set[int]) -> None:
         cfg = self.config
         acquiring = not self.reckoner.initialised
@@ -406,7 +419,8 @@ class AssociationQueue:
         for p in group:
             predicted = self._predict(p.msg.actuate_time_ns)
             speed = None if predicted is None else abs(predicted.speed_mps)
-            fix = build_fix(self.index, p.msg, self.geometry, speed_mps=speed, config=cfg.fixes)
+            fix = build_fix(self.index, p.msg, self.geometry, speed_mps=speed, config=cfg.fixes,
+                            evidence=self._heading_evidence(p.msg, speed))
             if predicted is not None and abs(predicted.yaw_rate_rps) > cfg.turning_yaw_rate_rps:
                 # still turning at the loop (e.g. just out of an intersection): the fix's "parallel to the lane"
                 # assumption does not hold, its heading says little
