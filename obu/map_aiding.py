@@ -142,6 +142,10 @@ class MapAidConfig(BaseModel):
     steady_s: float = Field(default=1.0, gt=0.0, le=10.0, description="yaw rate quiet this long: manoeuvre over")
     quiet_yaw_rate_rps: float = Field(default=0.03, gt=0.0, le=1.0, description="within this of its mean")
     quiet_mean_yaw_rate_rps: float = Field(default=0.04, gt=0.0, le=1.0, description="mean within this (bias)")
+    quiet_mean_floor_rps: float = Field(
+        default=0.01, gt=0.0, le=1.0,
+        description="the mean limit is the smaller of quiet_mean_yaw_rate_rps and this plus bias_drift_sigmas "
+        "sigma of the unlearned yaw-rate bias: a slow lane change back must not pass for a bias")
 
 
 @dataclass(frozen=True, slots=True)
@@ -247,14 +251,27 @@ class MapAider:
         drift = per_m if source is YawSource.STEERING else per_s if source is YawSource.GYRO else min(per_m, per_s)
         return self.config.bias_drift_sigmas * drift
 
-    def _quiet(self, t_ns: int) -> bool:
-        """The yaw rate against the road has been steady and small over the last ``steady_s``."""
+    def _bias_rate_rps(self, reckoner: Reckoner, st: ReckonedState) -> float:
+        """``bias_drift_sigmas`` sigma of the unlearned yaw-rate bias, rad/s (a steering offset at this speed, a gyro
+        bias; the fused source: the smaller)."""
+        lp = reckoner.learned()
+        steer = lp.sigma_steering_offset_rad / self.geometry.wheelbase_m * abs(st.speed_mps)
+        gyro = lp.sigma_yaw_rate_bias_rps
+        source = reckoner.config.yaw_source
+        rate = steer if source is YawSource.STEERING else gyro if source is YawSource.GYRO else min(steer, gyro)
+        return self.config.bias_drift_sigmas * rate
+
+    def _quiet(self, t_ns: int, bias_rate_rps: float = math.inf) -> bool:
+        """The yaw rate against the road has been steady and small over the last ``steady_s``: its mean within
+        what the unlearned bias explains (``bias_rate_rps`` + ``quiet_mean_floor_rps``, at most
+        ``quiet_mean_yaw_rate_rps``)."""
         cfg, recent = self.config, self._recent_yaw
         if not recent or t_ns - recent[0][0] < self._steady_ns - self._check_ns // 2:
             return False
         values = [v for _, v in recent]
         mean = sum(values) / len(values)
-        return abs(mean) <= cfg.quiet_mean_yaw_rate_rps and max(abs(v - mean) for v in values) <= cfg.quiet_yaw_rate_rps
+        mean_limit = min(cfg.quiet_mean_yaw_rate_rps, bias_rate_rps + cfg.quiet_mean_floor_rps)
+        return abs(mean) <= mean_limit and max(abs(v - mean) for v in values) <= cfg.quiet_yaw_rate_rps
 
     def _episode(self, reckoner: Reckoner, st: ReckonedState, dh: float, triggered: bool, hard: bool) -> bool:
         """Advance the manoeuvre episode at the current check; True while it holds the aiding off."""
@@ -280,7 +297,12 @@ class MapAider:
             return False
         # (turning out of an intersection is no lane change: it is over when the yaw rate is)
         min_ns = 0 if self._exit_episode else self._min_lc_ns
-        over = self._quiet(t) and t - self._episode_ns >= min_ns and t - self._hard_ns >= self._settle_ns
+        # over: quiet for steady_s, long enough, and the heading against the lane back within what the unlearned
+        # bias explains (at the top of a lane change the yaw rate is quiet for a moment, the heading is not back)
+        drift_rad = max(self._bias_drift_rad(reckoner, st), cfg.manoeuvre_heading_rad)
+        back = self._dh_ref is None or abs(wrap_angle_rad(dh - self._dh_ref)) <= drift_rad
+        over = (back and self._quiet(t, self._bias_rate_rps(reckoner, st)) and t - self._episode_ns >= min_ns
+                and t - self._hard_ns >= self._settle_ns)
         if not (over or drift):
             return True
         # back to lane keeping (or drifting, not manoeuvring): what is left against the lane is the reckoning's
