@@ -241,25 +241,22 @@ class MapAider:
         return self._last_check_ns < self._suspended_until_ns or self._episode_ns >= 0
 
     # -- manoeuvres ------------------------------------------------------------------------------------------------
-    def _bias_drift_rad(self, reckoner: Reckoner, st: ReckonedState) -> float:
-        """How far (``bias_drift_sigmas`` sigma) the unlearned yaw-rate bias may have moved the heading since the
-        reference was last confirmed, rad: a steering offset per metre driven, a gyro bias per second."""
+    def _bias_bounds(self, reckoner: Reckoner, st: ReckonedState) -> tuple[float, float]:
+        """``bias_drift_sigmas`` sigma of what the unlearned yaw-rate bias does to the heading: how far it may have
+        moved it since the reference was last confirmed (rad) and how fast it moves it now (rad/s). A steering
+        offset acts per metre driven, a gyro bias per second; the fused source: the smaller of the two."""
         lp = reckoner.learned()
-        per_m = lp.sigma_steering_offset_rad / self.geometry.wheelbase_m * max(st.distance_m - self._ref_dist_m, 0.0)
-        per_s = lp.sigma_yaw_rate_bias_rps * max(st.t_ns - self._ref_ns, 0) * 1e-9
+        steer_per_m = lp.sigma_steering_offset_rad / self.geometry.wheelbase_m
+        gyro_rps = lp.sigma_yaw_rate_bias_rps
+        steer = (steer_per_m * max(st.distance_m - self._ref_dist_m, 0.0), steer_per_m * abs(st.speed_mps))
+        gyro = (gyro_rps * max(st.t_ns - self._ref_ns, 0) * 1e-9, gyro_rps)
         source = reckoner.config.yaw_source
-        drift = per_m if source is YawSource.STEERING else per_s if source is YawSource.GYRO else min(per_m, per_s)
-        return self.config.bias_drift_sigmas * drift
-
-    def _bias_rate_rps(self, reckoner: Reckoner, st: ReckonedState) -> float:
-        """``bias_drift_sigmas`` sigma of the unlearned yaw-rate bias, rad/s (a steering offset at this speed, a gyro
-        bias; the fused source: the smaller)."""
-        lp = reckoner.learned()
-        steer = lp.sigma_steering_offset_rad / self.geometry.wheelbase_m * abs(st.speed_mps)
-        gyro = lp.sigma_yaw_rate_bias_rps
-        source = reckoner.config.yaw_source
-        rate = steer if source is YawSource.STEERING else gyro if source is YawSource.GYRO else min(steer, gyro)
-        return self.config.bias_drift_sigmas * rate
+        k = self.config.bias_drift_sigmas
+        if source is YawSource.STEERING:
+            return k * steer[0], k * steer[1]
+        if source is YawSource.GYRO:
+            return k * gyro[0], k * gyro[1]
+        return k * min(steer[0], gyro[0]), k * min(steer[1], gyro[1])
 
     def _quiet(self, t_ns: int, bias_rate_rps: float = math.inf) -> bool:
         """The yaw rate against the road has been steady and small over the last ``steady_s``: its mean within
@@ -288,8 +285,9 @@ class MapAider:
             self._calm_ns = t + self._settle_ns
         calm = not triggered and t >= self._calm_ns
         drift = t - self._episode_ns > self._max_manoeuvre_ns
+        bias_drift_rad, bias_rate_rps = self._bias_bounds(reckoner, st)
         if (not drift and self._ref_heading_sigma_rad <= cfg.trusted_heading_sigma_rad
-                and self._bias_drift_rad(reckoner, st) <= cfg.manoeuvre_heading_rad):
+                and bias_drift_rad <= cfg.manoeuvre_heading_rad):
             if not calm:  # trusted reference: the episode is over once calm
                 self._suspended_until_ns = max(self._suspended_until_ns, self._calm_ns)
                 return True
@@ -299,9 +297,9 @@ class MapAider:
         min_ns = 0 if self._exit_episode else self._min_lc_ns
         # over: quiet for steady_s, long enough, and the heading against the lane back within what the unlearned
         # bias explains (at the top of a lane change the yaw rate is quiet for a moment, the heading is not back)
-        drift_rad = max(self._bias_drift_rad(reckoner, st), cfg.manoeuvre_heading_rad)
-        back = self._dh_ref is None or abs(wrap_angle_rad(dh - self._dh_ref)) <= drift_rad
-        over = (back and self._quiet(t, self._bias_rate_rps(reckoner, st)) and t - self._episode_ns >= min_ns
+        back = self._dh_ref is None or abs(wrap_angle_rad(dh - self._dh_ref)) <= max(bias_drift_rad,
+                                                                                   cfg.manoeuvre_heading_rad)
+        over = (back and self._quiet(t, bias_rate_rps) and t - self._episode_ns >= min_ns
                 and t - self._hard_ns >= self._settle_ns)
         if not (over or drift):
             return True
