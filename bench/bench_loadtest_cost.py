@@ -1,6 +1,7 @@
 """The CPU cost of one hosted OBU, measured apart from real time: a load-test worker's loop
-(:mod:`cvis.loadtest_worker`: one :class:`obu.can_feed.FeedHub`, every :class:`obu.daemon.ObuDaemon` polling its
-python-can ``virtual`` bus, one zenoh session) run as fast as it goes on an injected clock, 20 ms per turn, over a
+(:mod:`cvis.loadtest_worker`: every :class:`obu.daemon.ObuDaemon` polling its python-can bus -- its log as a
+:class:`obu.can.replay_bus.ReplayBus`, or with ``CVIS_BENCH_CAN_BUS=virtual`` a ``virtual`` channel that one
+:class:`obu.can_feed.FeedHub` sends onto --, one zenoh session) run as fast as it goes on an injected clock, 20 ms per turn, over a
 simulated run of the load-test ring where every car drives for the whole run. The calibrations the RSUs would send
 (:func:`rsu.calibration.build_calibration` of every actuation) are put on the session when due, so the OBUs track as
 in a load test. Reported: CPU seconds per simulated second per OBU, of the process (zenoh's threads included) and of
@@ -9,7 +10,7 @@ which slows it down).
 
 This is what ``cvis loadtest`` spends per hosted OBU, without the wait for the wall clock, so it is robust to other
 work sharing the CPU (that work still slows the caches). Run: ``python -m bench loadtest_cost``
-(``CVIS_BENCH_OBUS=25``, ``CVIS_BENCH_DURATION=60``).
+(``CVIS_BENCH_OBUS=25``, ``CVIS_BENCH_DURATION=60``, ``CVIS_BENCH_CAN_BUS=replay``).
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ RING = Path(default_db_path()).with_name("ring.json")
 TICK_NS = 20_000_000
 
 
-def measure(obus: int, duration_s: float, profile: bool = False) -> dict[str, float]:
+def measure(obus: int, duration_s: float, profile: bool = False, can_bus: str = "replay") -> dict[str, float]:
     index = RoadIndex.build(load_road_db(RING))
     with tempfile.TemporaryDirectory(prefix="cvis-bench-cost-") as tmp:
         run = Path(tmp) / "run"
@@ -59,7 +60,9 @@ def measure(obus: int, duration_s: float, profile: bool = False) -> dict[str, fl
         now = [epoch]
         hub = FeedHub(clock_ns=lambda: now[0], late_after_ns=10**12)
         settings = [ObuSettings(vehicle_id=v, road_db=RING, zenoh=ZenohSettings(mode="peer"),
-                                can=CanFeedSettings(log_file=run / "can" / f"{v}.log", epoch_ns=epoch),
+                                can=CanFeedSettings(log_file=run / "can" / f"{v}.log", epoch_ns=epoch,
+                                                    replay_via="bus" if can_bus == "replay" else "virtual",
+                                                    late_after_s=60.0),
                                 start=StartHint(section_id=h.section_id, lane_id=h.lane_id))
                     for v, h in sorted(hints.items())]
         _, profile_ = load_resources(settings[0])
@@ -87,7 +90,8 @@ def measure(obus: int, duration_s: float, profile: bool = False) -> dict[str, fl
                     sent += 1
                 if sent:
                     time.sleep(0.002)  # let zenoh's callback threads hand them over
-                hub.pump()
+                if can_bus == "virtual":
+                    hub.pump()
                 for d, f in feeds:
                     n = f.take_unread() if f is not None else None
                     d.step(0.0, poll_bus=n is None or n > 0, frames=n)
@@ -114,8 +118,11 @@ def measure(obus: int, duration_s: float, profile: bool = False) -> dict[str, fl
 def main() -> None:
     obus = int(os.environ.get("CVIS_BENCH_OBUS", "25"))
     duration_s = float(os.environ.get("CVIS_BENCH_DURATION", "60"))
-    r = measure(obus, duration_s, profile=os.environ.get("CVIS_BENCH_PROFILE") == "1")
-    print(f"{int(r['obus'])} OBUs on the ring, {r['sim_s']:g} s simulated in {r['wall_s']:.1f} s of wall time: "
+    can_bus = os.environ.get("CVIS_BENCH_CAN_BUS", "replay")
+    if can_bus not in ("replay", "virtual"):
+        raise SystemExit(f"error: CVIS_BENCH_CAN_BUS={can_bus!r}: one of replay, virtual")
+    r = measure(obus, duration_s, profile=os.environ.get("CVIS_BENCH_PROFILE") == "1", can_bus=can_bus)
+    print(f"{int(r['obus'])} OBUs on the ring ({can_bus} CAN bus), {r['sim_s']:g} s simulated in {r['wall_s']:.1f} s of wall time: "
           f"{r['process_ms_per_sim_s_per_obu']:.2f} ms CPU per simulated s per OBU (process), "
           f"{r['loop_thread_ms_per_sim_s_per_obu']:.2f} ms (the loop's thread); {int(r['frames'])} CAN frames, "
           f"{int(r['accepted'])} calibrations accepted")

@@ -55,7 +55,7 @@ class LoadSystem(System):
     (:attr:`obus` is keyed by worker name; :attr:`worker_vehicles` says who runs where)."""
 
     def __init__(self, config: SystemConfig, obus_per_worker: int, max_runtime_s: float,
-                 profile_dir: Path | None = None, worker_tick_s: float = 0.02) -> None:
+                 profile_dir: Path | None = None, worker_tick_s: float = 0.02, can_bus: str = "replay") -> None:
         if obus_per_worker < 1:
             raise SystemRunError(f"obus_per_worker must be >= 1, got {obus_per_worker}")
         super().__init__(config)
@@ -63,6 +63,7 @@ class LoadSystem(System):
         self.max_runtime_s = max_runtime_s
         self.profile_dir = profile_dir
         self.worker_tick_s = worker_tick_s
+        self.can_bus = can_bus
         self._ctx = multiprocessing.get_context("spawn")
         vids = list(self.vehicle_ids)
         self.worker_vehicles: dict[str, tuple[str, ...]] = {
@@ -79,7 +80,7 @@ class LoadSystem(System):
                                     hint.section_id if hint else None, hint.lane_id if hint else None))
             spec = WorkerSpec(name, self.endpoint, str(self.road_db), self.epoch_ns, self.config.report_rate_hz,
                               tuple(obus), str(self.log_dir / f"{name}.log"), self.max_runtime_s, self.config.verbose,
-                              tick_s=self.worker_tick_s, stats_path=str(self.stats_path(name)),
+                              tick_s=self.worker_tick_s, stats_path=str(self.stats_path(name)), can_bus=self.can_bus,
                               profile_path=str(self.profile_dir / f"{name}.prof") if self.profile_dir else None)
             out[name] = WorkerProcess(spec, self._ctx)
         return out
@@ -163,7 +164,10 @@ class LoadTestConfig:
     tick_s: float = 1.0
     """Progress every this many seconds."""
     worker_tick_s: float = 0.02
-    """How often a worker sends the due CAN frames and steps its OBUs (:mod:`cvis.loadtest_worker`)."""
+    """How often a worker steps its OBUs (each reads the CAN frames now due; :mod:`cvis.loadtest_worker`)."""
+    can_bus: str = "replay"
+    """Each OBU's CAN bus: ``replay`` (its log as a python-can bus) or ``virtual`` (a feeder sends it onto a
+    python-can virtual channel): :mod:`cvis.loadtest_worker`."""
     verbose: bool = False
     profile_dir: Path | None = None
     """Measurement only (``bench``): each worker profiles its loop into ``<profile_dir>/<worker>.prof``."""
@@ -305,7 +309,7 @@ def run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] | 
     system = LoadSystem(SystemConfig(run_dir=prepared.run_dir, road_db=prepared.road_db, vehicle_ids=hinted,
                                      lead_s=lead_s, report_rate_hz=cfg.report_rate_hz, log_dir=cfg.work_dir / "logs",
                                      start_timeout_s=30.0 + 2.0 * n_workers, verbose=cfg.verbose),
-                        per_worker, max_runtime_s, cfg.profile_dir, cfg.worker_tick_s)
+                        per_worker, max_runtime_s, cfg.profile_dir, cfg.worker_tick_s, cfg.can_bus)
     sampler = _ProcSampler()
     marked = False
     try:
@@ -350,7 +354,7 @@ def run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] | 
     config = {"vehicles": cfg.vehicles, "obus": len(hinted), "duration_s": cfg.duration_s,
               "headway_s": cfg.headway_s, "seed": cfg.seed, "obus_per_worker": per_worker, "workers": n_workers,
               "rsus": len(system.rsus), "report_rate_hz": cfg.report_rate_hz, "can_rate_hz": cfg.can_rate_hz,
-              "worker_tick_s": cfg.worker_tick_s,
+              "worker_tick_s": cfg.worker_tick_s, "can_bus": cfg.can_bus,
               "road_db": str(prepared.road_db), **dict(prepared.options), "run_dir": str(prepared.run_dir)}
     report = build_report(config=config, score=score, actuations=load_actuations(prepared.run_dir),
                           calibrations_received=calib,

@@ -141,6 +141,9 @@ def loadtest(
     seed: Annotated[int, typer.Option("--seed", help="scenario seed")] = 0,
     obus_per_worker: Annotated[int | None, typer.Option("--obus-per-worker", help="OBUs hosted by one worker "
                                                         "process, in [1, 500] (default: two workers per core)")] = None,
+    can_bus: Annotated[str, typer.Option("--can-bus", help="each OBU's python-can bus: replay (its CAN log as a bus "
+                                         "interface, paced by the clock) or virtual (a feeder thread per worker "
+                                         "sends the log onto a virtual channel: what that hop costs)")] = "replay",
     streams: Annotated[str, typer.Option("--streams", help="auto | corridor | topology: the load scenario's "
                                          "streams (auto: the corridor's on the bundled corridor)")] = "auto",
     sweep: Annotated[str | None, typer.Option("--sweep", help="run these sizes in sequence, e.g. 10,50,100,200 "
@@ -185,6 +188,8 @@ def loadtest(
         raise CliError(f"--report-rate-hz: {report_rate_hz:g} Hz: must be in [0.1, 50] Hz")
     if obus_per_worker is not None and not 1 <= obus_per_worker <= 500:
         raise CliError(f"--obus-per-worker: {obus_per_worker}: must be in [1, 500]")
+    if can_bus not in ("replay", "virtual"):
+        raise CliError(f"--can-bus: {can_bus!r}: one of replay, virtual")
     if streams not in ("auto", "corridor", "topology"):
         raise CliError(f"--streams: {streams!r}: one of auto, corridor, topology")
     try:
@@ -196,7 +201,8 @@ def loadtest(
     cfg = LoadTestConfig(vehicles=vehicles or 20, duration_s=duration, work_dir=root, road_db=road_db,
                          headway_s=headway_s, seed=seed, obus_per_worker=obus_per_worker,
                          report_rate_hz=report_rate_hz, can_rate_hz=rate_hz,
-                         lanes=parse_lanes(lanes) if lanes is not None else None, streams=streams, verbose=verbose)
+                         lanes=parse_lanes(lanes) if lanes is not None else None, streams=streams, verbose=verbose,
+                         can_bus=can_bus)
     try:
         with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
                       TimeElapsedColumn(), console=console, transient=True) as bar:

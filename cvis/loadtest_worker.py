@@ -2,12 +2,18 @@
 
 :func:`worker_main` runs in a process started with multiprocessing's ``spawn`` context: one zenoh client session,
 every hosted :class:`obu.daemon.ObuDaemon` on it, and **one thread** doing all the CAN work: every ``tick_s``
-(20 ms) the worker's :class:`obu.can_feed.FeedHub` sends every frame now due from all its OBUs' logs (merged in
-time order) through python-can onto each OBU's own ``virtual`` channel, then each daemon's :meth:`step` reads its
-bus (``poll_can``: no Notifier thread), processes samples and calibrations, publishes reports and serves its
-queries. No thread per OBU: at 50 Hz CAN hundreds of threads waking 175 times a second cost more than the OBUs'
-work. A turn that takes longer than ``tick_s`` is an overrun (counted; the next turn starts at once). The loop
-statistics go to ``stats_path`` (JSON) at the end. Frames sent more than ``late_after_s`` after their time are
+(20 ms) each daemon's :meth:`step` reads its python-can bus (``poll_can``: no Notifier thread) -- every frame now
+due --, processes samples and calibrations, publishes reports and serves its queries. No thread per OBU: at 50 Hz
+CAN hundreds of threads waking 175 times a second cost more than the OBUs' work. ``can_bus`` is each OBU's bus:
+
+* ``"replay"`` (default): a :class:`obu.can.replay_bus.ReplayBus`, the OBU's log as a python-can bus, paced by the
+  clock (``can.replay_via = "bus"``);
+* ``"virtual"``: the worker's :class:`obu.can_feed.FeedHub` sends every frame now due from all its OBUs' logs
+  (merged in time order) onto each OBU's own python-can ``virtual`` channel, which the OBU reads: the two-hop path
+  of ``cvis obu run --can-log``, kept to measure what that hop costs.
+
+A turn that takes longer than ``tick_s`` is an overrun (counted; the next turn starts at once). The loop
+statistics go to ``stats_path`` (JSON) at the end. Frames delivered more than ``late_after_s`` after their time are
 counted ``feed_late_frames`` in each OBU's status.
 
 The mid-run state-file writes are at most one a minute per OBU (``state_interval_s``): each is two fsyncs that
@@ -59,6 +65,8 @@ class WorkerSpec:
     stats_path: str | None = None
     late_after_s: float = 0.05
     state_interval_s: float = 60.0
+    can_bus: str = "replay"
+    """Each OBU's CAN bus: ``replay`` (its log as a python-can bus) or ``virtual`` (the hub's; module docstring)."""
     profile_path: str | None = None
     """Measurement only: profile the loop (cProfile on this thread's CPU time, ``time.thread_time``) into this file."""
 
@@ -87,7 +95,9 @@ def worker_main(spec: WorkerSpec) -> None:
     settings = [ObuSettings(
         vehicle_id=o.vehicle_id, road_db=Path(spec.road_db), report_rate_hz=spec.report_rate_hz,
         zenoh=ZenohSettings(mode="client", connect=[spec.endpoint]),
-        can=CanFeedSettings(log_file=Path(o.can_log), epoch_ns=spec.epoch_ns),
+        can=CanFeedSettings(log_file=Path(o.can_log), epoch_ns=spec.epoch_ns,
+                            replay_via="bus" if spec.can_bus == "replay" else "virtual",
+                            late_after_s=spec.late_after_s),
         start=StartHint(section_id=o.section_id, lane_id=o.lane_id),
         state=StateSettings(path=Path(o.state_file), min_interval_s=spec.state_interval_s)) for o in spec.obus]
     index, profile = load_resources(settings[0], where=spec.name)
@@ -111,7 +121,8 @@ def worker_main(spec: WorkerSpec) -> None:
                 profiler.enable()
             while not stop.is_set() and time.monotonic() < deadline:
                 t0 = time.monotonic()
-                hub.pump()
+                if spec.can_bus == "virtual":
+                    hub.pump()
                 for d, f in feeds:
                     n = f.take_unread() if f is not None else None
                     d.step(0.0, poll_bus=n is None or n > 0, frames=n)

@@ -43,7 +43,7 @@ import can
 from can.io.canutils import CanutilsLogReader
 
 __all__ = ["CanLogFeed", "FeedError", "FeedHub", "FeedOpener", "HubFeed", "LogFeed", "first_frame_t_ns",
-           "iter_log_frames", "open_log_feed", "sim_run_t0_ns"]
+           "iter_log_frames", "log_offset_ns", "open_log_feed", "sim_run_t0_ns"]
 
 logger = logging.getLogger(__name__)
 
@@ -96,8 +96,13 @@ def _frame_of(msg: can.Message) -> _Frame:
                   error_state_indicator=msg.error_state_indicator)
 
 
-def _candump_line(line: str) -> tuple[int, can.Message] | None:
-    """(log time ns, frame) of one candump line; None for a blank line. Raises ValueError for a bad line."""
+_SKIP = (-1, None)
+"""What :func:`_candump_line` returns for a frame whose ID is not wanted."""
+
+
+def _candump_line(line: str, wanted: frozenset[int] | None = None) -> tuple[int, can.Message | None] | None:
+    """(log time ns, frame) of one candump line; None for a blank line; :data:`_SKIP` for a frame whose ID is not
+    in ``wanted`` (judged on the ID alone on the fast path). Raises ValueError for a bad line."""
     parts = line.split()
     if not parts:
         return None
@@ -107,18 +112,25 @@ def _candump_line(line: str) -> tuple[int, can.Message] | None:
         if sec.isdigit() and (not frac or frac.isdigit()) and data[:1] not in ("#", "r", "R") and len(can_id) <= 8:
             ident = int(can_id, 16)
             if not ident & _CAN_ERR_FLAG:
+                if wanted is not None and ident not in wanted:
+                    return _SKIP
                 payload = bytearray.fromhex(data)
                 return (int(sec) * 1_000_000_000 + int(frac.ljust(9, "0")[:9] or "0"),
                         _Frame(timestamp=0.0, arbitration_id=ident, is_extended_id=len(can_id) > 3, data=payload,
                                dlc=len(payload), is_rx=len(parts) == 3 or parts[3].lower() == "r"))
     for msg in CanutilsLogReader(io.StringIO(line)):  # remote, error and FD frames, odd timestamps: python-can's
+        if wanted is not None and not msg.is_error_frame and msg.arbitration_id not in wanted:
+            return _SKIP
         return round(msg.timestamp * 1e9), _frame_of(msg)
     return None
 
 
-def iter_log_frames(path: str | Path) -> Iterator[tuple[int, can.Message]]:
-    """``(log time ns, frame)`` of every frame of a log, in file order (module docstring). Raises ``ValueError``
-    (or python-can's errors) for a line it cannot read, :class:`FeedError` for a missing file."""
+def iter_log_frames(path: str | Path, *, wanted_ids: frozenset[int] | None = None,
+                    skipped: dict[str, int] | None = None) -> Iterator[tuple[int, can.Message]]:
+    """``(log time ns, frame)`` of every frame of a log, in file order (module docstring). With ``wanted_ids`` only
+    the data frames of those IDs (and error frames) are yielded, the others counted in
+    ``skipped["feed_frames_filtered"]`` when given. Raises ``ValueError`` (or python-can's errors) for a line it
+    cannot read, :class:`FeedError` for a missing file."""
     path = Path(path)
     if not path.is_file():
         raise FeedError(f"CAN log {path}: no such file")
@@ -126,14 +138,24 @@ def iter_log_frames(path: str | Path) -> Iterator[tuple[int, can.Message]]:
         with path.open(encoding="utf-8") as f:
             for n, line in enumerate(f, 1):
                 try:
-                    frame = _candump_line(line)
+                    frame = _candump_line(line, wanted_ids)
                 except (ValueError, IndexError) as exc:
                     raise ValueError(f"{path}:{n}: not a candump frame: {line.strip()[:80]!r} ({exc})") from None
-                if frame is not None:
-                    yield frame
+                if frame is None:
+                    continue
+                t_ns, msg = frame
+                if msg is None:
+                    if skipped is not None:
+                        skipped["feed_frames_filtered"] += 1
+                    continue
+                yield t_ns, msg
         return
     with can.LogReader(path) as reader:
         for msg in reader:
+            if wanted_ids is not None and not msg.is_error_frame and msg.arbitration_id not in wanted_ids:
+                if skipped is not None:
+                    skipped["feed_frames_filtered"] += 1
+                continue
             yield round(msg.timestamp * 1e9), _frame_of(msg)
 
 
@@ -273,12 +295,13 @@ def open_log_feed(
     """A feed of ``path`` (not started) with the time mapping of :class:`obu.settings.CanFeedSettings`: the log
     time ``file_t0_ns`` (default: the sim run's ``t0_ns``, else the first frame) goes to ``epoch_ns`` (default:
     now + ``lead_s``). Raises :class:`FeedError` naming the file."""
-    return CanLogFeed(path, channel, offset_ns=_offset_ns(path, epoch_ns, lead_s, file_t0_ns, clock_ns),
+    return CanLogFeed(path, channel, offset_ns=log_offset_ns(path, epoch_ns, lead_s, file_t0_ns, clock_ns),
                       realtime=realtime, clock_ns=clock_ns)
 
 
-def _offset_ns(path: str | Path, epoch_ns: int | None, lead_s: float, file_t0_ns: int | None,
-               clock_ns: Callable[[], int]) -> int:
+def log_offset_ns(path: str | Path, epoch_ns: int | None, lead_s: float, file_t0_ns: int | None,
+                  clock_ns: Callable[[], int]) -> int:
+    """What to add to a log time to put it on the common clock (:func:`open_log_feed`'s mapping), ns."""
     if file_t0_ns is None:
         file_t0_ns = sim_run_t0_ns(path)
     if file_t0_ns is None:
@@ -396,7 +419,7 @@ class FeedHub:
         path = Path(path)
         if not path.is_file():
             raise FeedError(f"CAN log {path}: no such file")
-        feed = HubFeed(self, path, channel, _offset_ns(path, epoch_ns, lead_s, file_t0_ns, clock_ns), realtime)
+        feed = HubFeed(self, path, channel, log_offset_ns(path, epoch_ns, lead_s, file_t0_ns, clock_ns), realtime)
         self.feeds.append(feed)
         return feed
 

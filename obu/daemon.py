@@ -11,7 +11,8 @@ Threads
 * zenoh's threads run the calibration subscribers' callbacks, which only decode the payload, stamp its arrival
   time and put it (or a "bad payload" note) on the same queue -- they never call zenoh or block;
 * the replay feed (:mod:`obu.can_feed`), when the CAN source is a log (``feed_opener``: a load-test host passes
-  its :class:`obu.can_feed.FeedHub`'s, which sends every hosted OBU's frames from the host's thread);
+  its :class:`obu.can_feed.FeedHub`'s, which sends every hosted OBU's frames from the host's thread) -- or no feed
+  at all with ``can.replay_via = "bus"``: the bus is then the log itself (:class:`obu.can.replay_bus.ReplayBus`);
 * the main loop (:meth:`ObuDaemon.run`, or :meth:`ObuDaemon.step` driven by a host), the only thread touching the
   tracker: it drains the queue, feeds samples and calibrations in time order, publishes reports, answers the
   queryables (taken off their channels, never inside a callback) and moves the subscriptions.
@@ -75,8 +76,9 @@ from cvis.net import open_session_retrying
 from cvis.pubsub import declare_publisher, reply
 from obu.can.decoder import FrameDecoder
 from obu.can.listener import SampleListener
+from obu.can.replay_bus import ReplayBus
 from obu.can.source import CanSettings, can_filters_for, open_bus
-from obu.can_feed import FeedError, FeedOpener, LogFeed, open_log_feed
+from obu.can_feed import FeedError, FeedOpener, LogFeed, log_offset_ns, open_log_feed
 from obu.profile import VehicleProfile
 from obu.sample import MotionSample
 from obu.settings import ObuSettings, apply_start_pose, tracker_config
@@ -281,6 +283,9 @@ class ObuDaemon:
         cfg = self.settings.can
         channel = self.settings.can_channel
         filters = can_filters_for(self._decoder)
+        if cfg.log_file is not None and cfg.replay_via == "bus":
+            self._open_replay_bus(filters)
+            return
         if cfg.log_file is not None:
             bus_settings = CanSettings(interface="virtual", channel=channel)
         else:
@@ -299,6 +304,21 @@ class ObuDaemon:
             except FeedError as exc:
                 raise DaemonError(f"can.log_file: {exc}") from None
             self.feed.start()
+
+    def _open_replay_bus(self, filters: list[dict[str, Any]]) -> None:
+        """``replay_via = "bus"``: the bus is the log (:class:`obu.can.replay_bus.ReplayBus`), also the feed."""
+        cfg = self.settings.can
+        assert cfg.log_file is not None
+        try:
+            offset_ns = log_offset_ns(cfg.log_file, cfg.epoch_ns, cfg.lead_s, cfg.file_t0_ns, self._clock_ns)
+            bus = ReplayBus(cfg.log_file, can_filters=filters, offset_ns=offset_ns, realtime=cfg.replay == "realtime",
+                            clock_ns=self._clock_ns, late_after_ns=round(cfg.late_after_s * 1e9))
+        except FeedError as exc:
+            raise DaemonError(f"can.log_file: {exc}") from None
+        self._bus = self.feed = bus
+        if not self._poll_can:
+            self._notifier = can.Notifier(bus, [self._listener], timeout=0.1)
+        bus.start()
 
     def close(self) -> None:
         """Stop the CAN side, write the state file, undeclare everything (idempotent)."""

@@ -71,7 +71,9 @@ class CanFeedSettings(_Group):
       epoch is ``epoch_ns`` or, if not given, the daemon's start time plus ``lead_s``; ``file_t0_ns`` defaults to
       the sim run's ``t0_ns`` when the log lies in a sim run (``<run>/can/<vehicle>.log`` next to
       ``<run>/summary.json``, as the RSU's ``sim`` source maps it) and else to the log's first frame. Give the OBUs
-      and RSUs of a demo the same ``epoch_ns`` to share one time base.
+      and RSUs of a demo the same ``epoch_ns`` to share one time base. ``replay_via = "bus"`` skips the virtual
+      channel: the daemon's bus is a :class:`obu.can.replay_bus.ReplayBus` reading the log itself, paced by the
+      daemon's clock, with the same time mapping (what a load-test host uses).
 
     Frame times must be on the common clock: ``timestamps = "bus"`` takes the bus receive time (UTC on socketcan
     and for the replay); ``"clock"`` stamps each frame with the daemon's clock when python-can hands it over, for
@@ -87,6 +89,12 @@ class CanFeedSettings(_Group):
     lead_s: float = Field(default=1.0, ge=0.0, le=3600.0, description="epoch = start + lead_s when epoch_ns unset")
     file_t0_ns: int | None = Field(default=None, ge=0, description="the log time mapped onto the epoch")
     exit_at_end: bool = Field(default=False, description="stop the daemon once the replay is done and processed")
+    replay_via: Literal["virtual", "bus"] = Field(
+        default="virtual", description="virtual: a feeder thread sends the log onto a python-can virtual channel the "
+        "daemon reads; bus: the daemon's python-can bus is the log itself (obu.can.replay_bus, interface "
+        "cvis_replay: no second thread, no copy)")
+    late_after_s: float = Field(default=0.005, gt=0.0, le=60.0,
+                                description="a replayed frame delivered later than this after its time is late")
     timestamps: Literal["bus", "clock"] = Field(
         default="bus", description="frame times: the bus's (UTC on socketcan and the replay) or the daemon's clock "
         "when the frame is read (for interfaces whose timestamps are not UTC)")

@@ -1,0 +1,213 @@
+"""A python-can bus whose traffic is a recorded CAN log: the vehicle's ECUs, replayed, as a bus interface.
+
+:class:`ReplayBus` is a :class:`can.BusABC`: the OBU opens it, sets its ID filters and reads it with ``recv`` (its
+own polling or a :class:`can.Notifier`), exactly as it reads a vehicle's socketcan bus. Its receive side is the log
+(:func:`obu.can_feed.iter_log_frames`: candump ``.log`` exactly to the nanosecond, any other format through
+``can.LogReader``); a frame recorded at ``t`` (log time, ns) is received with the timestamp ``t + offset_ns`` (the
+common clock) once the injected clock (``clock_ns``, UTC ns) has reached it (``realtime``), or at once (fast).
+
+It replaces the two-hop replay of :mod:`obu.can_feed` (a feeder sends each frame onto a python-can ``virtual``
+channel, which copies it into a queue, and the OBU receives it from there) where that hop is only cost: a load-test
+host stepping a hundred OBUs spends more on the virtual channel's locks and copies than the OBUs on their frames.
+Nothing is sent through it: :meth:`send` raises ``can.CanOperationError`` (a replay is one-way).
+
+Filters: exact-ID filters (``can_mask`` covering the whole ID, what :func:`obu.can.source.can_filters_for`
+gives) are applied before a frame is built, like a socketcan kernel filter (a candump line whose ID is not wanted is
+skipped on its ID alone); any other filter is applied in software as each frame comes due (either way a filtered
+frame is counted ``feed_frames_filtered`` and never ends a ``recv`` early).
+
+Feed interface (:class:`obu.can_feed.LogFeed`): :meth:`start` (nothing is received before), :meth:`stop`,
+:attr:`done` (the whole log delivered, stopped, or failed), :attr:`error` and the counters of
+:class:`obu.can_feed.CanLogFeed` -- ``feed_frames_sent`` (received), ``feed_send_errors`` (always 0),
+``feed_late_frames`` (received more than ``late_after_ns`` after their time: a reader falling behind),
+``feed_late_max_us`` -- plus ``feed_frames_filtered`` (skipped by the ID filter). A log that cannot be read ends
+the feed (``error``, logged) and the bus then stays silent: it never raises into the reader.
+
+Registered with python-can as the interface ``cvis_replay`` (``can.Bus(interface="cvis_replay", channel=LOG)``).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import can
+
+from obu.can_feed import FeedError, iter_log_frames
+
+__all__ = ["ReplayBus"]
+
+logger = logging.getLogger(__name__)
+
+_FULL_STD = 0x7FF
+
+
+class _Finished(Exception):
+    """Raised out of ``_recv_internal`` when the replay ends while a ``recv`` waits (caught by :meth:`recv`)."""
+
+
+_FULL_EXT = 0x1FFFFFFF
+
+
+class ReplayBus(can.BusABC):
+    """The frames of ``channel`` (a CAN log's path) as a python-can bus (module docstring).
+
+    ``offset_ns`` maps log time to the common clock; ``realtime`` paces delivery by ``clock_ns``;
+    ``late_after_ns`` is the lateness counted ``feed_late_frames``. Raises :class:`obu.can_feed.FeedError` for a
+    missing log.
+    """
+
+    def __init__(
+        self,
+        channel: str | Path,
+        can_filters: Any = None,
+        *,
+        offset_ns: int = 0,
+        realtime: bool = True,
+        clock_ns: Callable[[], int] = time.time_ns,
+        late_after_ns: int = 5_000_000,
+        **kwargs: Any,
+    ) -> None:
+        self.path = Path(channel)
+        if not self.path.is_file():
+            raise FeedError(f"CAN log {self.path}: no such file")
+        self.channel_info = f"cvis_replay {self.path}"
+        self.offset_ns = offset_ns
+        self.realtime = realtime
+        self._clock_ns = clock_ns
+        self._late_after_ns = late_after_ns
+        self.error: str | None = None
+        self.counters: dict[str, int] = dict.fromkeys(
+            ("feed_frames_sent", "feed_send_errors", "feed_late_frames", "feed_late_max_us", "feed_frames_filtered"),
+            0)
+        self._wanted: frozenset[int] | None = None
+        self._frames: Iterator[tuple[int, can.Message]] | None = None
+        self._next: tuple[int, can.Message] | None = None
+        self._started = False
+        self._done = False
+        self._stop = threading.Event()
+        self._channel = str(self.path)
+        super().__init__(channel=self._channel, can_filters=can_filters, **kwargs)
+
+    # -- python-can ------------------------------------------------------------------------------------------------
+    def _apply_filters(self, filters: Any) -> None:
+        """Exact-ID filters become a set checked on the ID before a frame is built; others stay in software (so do
+        filters set once the replay has started): :meth:`_recv_internal` applies them."""
+        if self._started:
+            return
+        self._wanted = None
+        if not filters:
+            return
+        wanted = set()
+        for f in filters:
+            ext = f.get("extended")
+            full = _FULL_EXT if ext or f["can_id"] > _FULL_STD else _FULL_STD
+            if f.get("can_mask", 0) & full != full:
+                return  # a masked range: python-can's software filtering (BusABC.recv) does it
+            wanted.add(int(f["can_id"]) & full)
+        self._wanted = frozenset(wanted)
+        self._filters = None  # done here, not again in BusABC.recv
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            nxt = self._peek()
+            if nxt is not None:
+                t_ns, msg = nxt
+                now = self._clock_ns() if self.realtime else None
+                if now is None or t_ns <= now:
+                    self._next = None
+                    if self._filters is not None and not self._matches_filters(msg):
+                        self.counters["feed_frames_filtered"] += 1
+                        continue
+                    return self._take(t_ns, msg, now), True
+                wait_s = (t_ns - now) * 1e-9
+            else:
+                wait_s = None
+            if deadline is not None:
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    return None, True
+                wait_s = left if wait_s is None else min(wait_s, left)
+            if self._stop.wait(wait_s if wait_s is not None else 0.1) and self._done:
+                raise _Finished
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """python-can's ``recv``, except that a finished replay returns None at once (``BusABC.recv`` would keep
+        asking until the timeout is over)."""
+        if self._done:
+            return None
+        try:
+            return super().recv(timeout)
+        except _Finished:
+            return None
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        raise can.CanOperationError(f"{self.channel_info}: a replayed log is receive-only")
+
+    def shutdown(self) -> None:
+        self.stop()
+        super().shutdown()
+
+    # -- feed ------------------------------------------------------------------------------------------------------
+    @property
+    def done(self) -> bool:
+        """True once the whole log was received (or the replay was stopped or failed)."""
+        return self._done
+
+    def start(self) -> None:
+        """Start delivering (a bus opened but not started receives nothing)."""
+        if self._started:
+            raise RuntimeError("ReplayBus.start called twice")
+        self._started = True
+        try:
+            self._frames = iter_log_frames(self.path, wanted_ids=self._wanted, skipped=self.counters)
+        except Exception as exc:
+            self._fail(exc)
+
+    def stop(self, timeout_s: float = 1.0) -> None:
+        """Stop delivering (idempotent); a reader waiting in ``recv`` returns at once."""
+        if not self._done:
+            self._done = True
+            self._frames = None
+            self._next = None
+            logger.info("CAN replay of %s done: %s", self.path, self.counters)
+        self._stop.set()
+
+    # -- internals -------------------------------------------------------------------------------------------------
+    def _peek(self) -> tuple[int, can.Message] | None:
+        if self._next is not None:
+            return self._next
+        frames = self._frames
+        if frames is None:
+            return None
+        try:
+            for log_t_ns, msg in frames:
+                if not msg.is_error_frame:
+                    self._next = (log_t_ns + self.offset_ns, msg)
+                    return self._next
+        except Exception as exc:  # a broken log ends the replay, never the reader
+            self._fail(exc)
+            return None
+        self.stop()
+        return None
+
+    def _take(self, t_ns: int, msg: can.Message, now_ns: int | None) -> can.Message:
+        c = self.counters
+        if now_ns is not None and now_ns - t_ns > self._late_after_ns:
+            c["feed_late_frames"] += 1
+            if (now_ns - t_ns) // 1000 > c["feed_late_max_us"]:
+                c["feed_late_max_us"] = (now_ns - t_ns) // 1000
+        c["feed_frames_sent"] += 1
+        msg.timestamp = t_ns / 1e9
+        msg.channel = self._channel
+        return msg
+
+    def _fail(self, exc: Exception) -> None:
+        self.error = f"{type(exc).__name__}: {exc}"
+        logger.error("CAN replay of %s stopped: %s", self.path, self.error)
+        self.stop()
