@@ -1,12 +1,12 @@
 """The CPU cost of one hosted OBU, measured apart from real time: a load-test worker's loop
 (:mod:`cvis.loadtest_worker`: every :class:`obu.daemon.ObuDaemon` polling its python-can bus -- its log as a
 :class:`obu.can.replay_bus.ReplayBus`, or with ``CVIS_BENCH_CAN_BUS=virtual`` a ``virtual`` channel that one
-:class:`obu.can_feed.FeedHub` sends onto --, one zenoh session) run as fast as it goes on an injected clock, 20 ms per turn, over a
-simulated run of the load-test ring where every car drives for the whole run. The calibrations the RSUs would send
-(:func:`rsu.calibration.build_calibration` of every actuation) are put on the session when due, so the OBUs track as
-in a load test. Reported: CPU seconds per simulated second per OBU, of the process (zenoh's threads included) and of
-the loop's thread alone; the loop's share by part with ``CVIS_BENCH_PROFILE=1`` (cProfile on the thread's CPU time,
-which slows it down).
+:class:`obu.can_feed.FeedHub` sends onto --, one zenoh session) run as fast as it goes on an injected clock, 20 ms
+per turn, over a simulated run of the load-test ring where every car drives for the whole run. The calibrations
+the RSUs would send (:func:`rsu.calibration.build_calibration` of every actuation) are put on the session when due,
+so the OBUs track as in a load test. Reported: CPU seconds per simulated second per OBU, of the process (zenoh's
+threads included) and of the loop's thread alone; the loop's share by part with ``CVIS_BENCH_PROFILE=1`` (cProfile
+on the thread's CPU time, which slows it down).
 
 This is what ``cvis loadtest`` spends per hosted OBU, without the wait for the wall clock, so it is robust to other
 work sharing the CPU (that work still slows the caches). Run: ``python -m bench loadtest_cost``
@@ -122,7 +122,8 @@ def main() -> None:
     if can_bus not in ("replay", "virtual"):
         raise SystemExit(f"error: CVIS_BENCH_CAN_BUS={can_bus!r}: one of replay, virtual")
     r = measure(obus, duration_s, profile=os.environ.get("CVIS_BENCH_PROFILE") == "1", can_bus=can_bus)
-    print(f"{int(r['obus'])} OBUs on the ring ({can_bus} CAN bus), {r['sim_s']:g} s simulated in {r['wall_s']:.1f} s of wall time: "
+    print(f"{int(r['obus'])} OBUs on the ring ({can_bus} CAN bus), {r['sim_s']:g} s simulated in "
+          f"{r['wall_s']:.1f} s of wall time: "
           f"{r['process_ms_per_sim_s_per_obu']:.2f} ms CPU per simulated s per OBU (process), "
           f"{r['loop_thread_ms_per_sim_s_per_obu']:.2f} ms (the loop's thread); {int(r['frames'])} CAN frames, "
           f"{int(r['accepted'])} calibrations accepted")

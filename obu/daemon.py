@@ -503,7 +503,8 @@ class ObuDaemon:
         return seq
 
     def _publish_report(self, t_ns: int) -> None:
-        rep = self.tracker.report(t_ns).model_copy(update={"seq": self._next_seq()})
+        rep = self.tracker.report(t_ns, seq=self._seq)  # built with our seq: no model_copy
+        self._next_seq()  # after the report, as before: a report that raises uses no seq
         data = encode(rep)
         self.latest = rep
         self._latest_bytes = data

@@ -279,15 +279,19 @@ class Tracker:
         self._report_flags.add(PositionFlag.CALIBRATED.value)
 
     # -- output --------------------------------------------------------------------------------------------------
-    def report(self, t_ns: int) -> PositionReport:
-        """The position report at ``t_ns`` (also decides queued calibrations whose time has come)."""
+    def report(self, t_ns: int, *, seq: int | None = None) -> PositionReport:
+        """The position report at ``t_ns`` (also decides queued calibrations whose time has come).
+
+        ``seq`` is the envelope's ``seq`` when the caller numbers its messages itself (the daemon: one counter for
+        all it sends); by default the tracker's own count of reports (which advances either way)."""
         self._advance_time(t_ns)
         if self._aider is not None:
             self.counters.update(self._aider.counters)
         cfg = self.config
         flags = self._report_flags
         self._report_flags = set()
-        seq = self._seq
+        if seq is None:
+            seq = self._seq
         self._seq += 1
         self.counters["reports"] += 1
         base = {"sender_id": self.vehicle_id, "seq": seq, "sent_at_ns": t_ns, "vehicle_id": self.vehicle_id,

@@ -23,14 +23,15 @@ previous one carries FLAG_GAP. If a speed the ``speed_source`` needs is bad, no 
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import cantools
 
-from obu.can.checksum import checksum_ok
-from obu.can.fastdecode import Decoder, UnsupportedSignal, compile_decoder
+from obu.can.fastdecode import UnsupportedSignal, extraction_source
 from obu.profile import (
     SAMPLE_FIELDS,
     SPEED_SOURCE_FIELDS,
@@ -60,6 +61,7 @@ COUNTER_NAMES = (
 )
 
 _INF = math.inf
+_SAMPLE_ATTRS = tuple(f.name for f in dataclasses.fields(MotionSample))
 
 
 @dataclass(frozen=True, slots=True)
@@ -75,12 +77,11 @@ class _SourcePlan:
     road_wheel: bool
 
 
-@dataclass(slots=True)
+@dataclass(frozen=True, slots=True)
 class _MessagePlan:
     name: str
     frame_id: int
     length: int
-    decode: Decoder
     checksum: str
     counter_signal: str | None
     counter_modulo: int
@@ -88,14 +89,7 @@ class _MessagePlan:
     sources: tuple[_SourcePlan, ...]
     trigger: bool
     needed: frozenset[str]  # sample fields that must be valid to emit a sample (trigger message only)
-    last_counter: int | None = None
-    last_t_ns: int | None = None
-
-
-@dataclass(slots=True)
-class _Held:
-    value: float
-    t_ns: int
+    wanted: tuple[str, ...]  # the signals the frame is decoded for
 
 
 @dataclass(frozen=True, slots=True)
@@ -127,6 +121,10 @@ class FrameDecoder:
     ``db`` defaults to the profile's DBC. ``fast`` uses the precompiled extraction of :mod:`obu.can.fastdecode`
     (falling back to cantools for a message it cannot compile); ``fast=False`` always decodes with cantools.
     ``counters`` holds the counts named in ``COUNTER_NAMES``. Not thread-safe: feed it from one thread.
+
+    Each message plan is compiled into one function (:func:`_handler_source`) that takes a frame from its length
+    check to the values it holds or the sample it emits, in the order of the module docstring, with the profile's
+    signals, ranges and factors written into it: no dict of decoded signals, no loops over the plan.
     """
 
     def __init__(
@@ -138,22 +136,24 @@ class FrameDecoder:
         if problems:
             raise ProfileError(f"profile {profile.name}: " + "; ".join(problems))
         self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
-        self._plans: dict[int, _MessagePlan] = {}
-        for name in profile.messages:
-            plan = self._make_plan(name, fast)
-            self._plans[plan.frame_id] = plan
-        self._held: dict[str, _Held] = {}
         self._held_fields = self._make_held_fields()
+        # (value, t_ns) of each held field, by index in _held_fields; written and read by the compiled handlers
+        self._held: list[tuple[float, int] | None] = [None] * len(self._held_fields)
         self._freshness_ns = round(profile.limits.freshness_limit_s * 1e9)
         self._gap_ns = round(profile.limits.gap_limit_s * 1e9)
-        self._last_sample_t_ns: int | None = None
+        self._plans: dict[int, _MessagePlan] = {}
+        self._handlers: dict[int, Callable[[bytes | bytearray, int], MotionSample | None]] = {}
+        for name in profile.messages:
+            plan = self._make_plan(name)
+            self._plans[plan.frame_id] = plan
+            self._handlers[plan.frame_id] = self._compile(plan, fast)
 
     @property
     def frame_ids(self) -> frozenset[int]:
         """Arbitration IDs the profile needs (for bus-level filters)."""
         return frozenset(self._plans)
 
-    def _make_plan(self, name: str, fast: bool) -> _MessagePlan:
+    def _make_plan(self, name: str) -> _MessagePlan:
         profile = self.profile
         spec = profile.messages[name]
         message = self.db.get_message_by_name(name)
@@ -188,15 +188,12 @@ class FrameDecoder:
         if spec.counter_signal:
             wanted.append(spec.counter_signal)
         wanted += list(spec.match)
-        wanted = list(dict.fromkeys(wanted))
-        decode = self._make_decode(message, wanted, fast)
         trigger = name == profile.trigger_message
         needed = frozenset(SAMPLE_FIELDS[f] for f in SPEED_SOURCE_FIELDS[profile.speed_source]) if trigger else None
         return _MessagePlan(
             name=name,
             frame_id=message.frame_id,
             length=message.length,
-            decode=decode,
             checksum=spec.checksum,
             counter_signal=spec.counter_signal,
             counter_modulo=spec.counter_modulo,
@@ -204,21 +201,29 @@ class FrameDecoder:
             sources=tuple(sources),
             trigger=trigger,
             needed=needed or frozenset(),
+            wanted=tuple(dict.fromkeys(wanted)),
         )
 
-    @staticmethod
-    def _make_decode(message: Any, wanted: list[str], fast: bool) -> Decoder:
+    def _compile(self, plan: _MessagePlan, fast: bool) -> Callable[[bytes | bytearray, int], MotionSample | None]:
+        message = self.db.get_message_by_name(plan.name)
+        var = {sig: f"s{i}" for i, sig in enumerate(plan.wanted)}
+        extraction: list[str] | None = None
+        env: dict[str, Any] = {}
         if fast:
             try:
-                return compile_decoder(message, wanted)
+                extraction, env = extraction_source(message, plan.wanted, [var[s] for s in plan.wanted])
             except UnsupportedSignal:
-                pass
-
-        def decode(data: bytes | bytearray) -> dict[str, float]:
-            values: dict[str, float] = message.decode(bytes(data), decode_choices=False, scaling=True)
-            return values
-
-        return decode
+                extraction = None
+        if extraction is None:
+            env = {"_cantools_decode": message.decode, "_names": plan.wanted}
+        env.update(
+            counters=self.counters, held=self._held, isfinite=math.isfinite, MotionSample=MotionSample,
+            road_to_steering=steering_wheel_from_road_wheel, geometry=self.profile.geometry,
+        )
+        src = _handler_source(plan, extraction, var, self._held_fields, self._freshness_ns, self._gap_ns, env)
+        exec(compile(src, f"<FrameDecoder {plan.name}>", "exec"), env)  # source built from numbers and our names
+        handler: Callable[[bytes | bytearray, int], MotionSample | None] = env["make"]()
+        return handler
 
     def _make_held_fields(self) -> tuple[_HeldField, ...]:
         trigger = self.profile.trigger_message
@@ -238,98 +243,161 @@ class FrameDecoder:
         """Process one frame received at ``t_ns`` (ns, the OBU time base); return a sample if it completed one."""
         counters = self.counters
         counters["frames_seen"] += 1
-        plan = self._plans.get(arbitration_id)
-        if plan is None:
+        handler = self._handlers.get(arbitration_id)
+        if handler is None:
             counters["frames_skipped"] += 1
             return None
-        if len(data) != plan.length:
-            counters["wrong_length"] += 1
-            return None
-        if plan.checksum != "none" and not checksum_ok(plan.checksum, arbitration_id, data):
-            counters["checksum_errors"] += 1
-            return None
-        try:
-            values = plan.decode(data)
-        except Exception:  # any decode failure of a malformed frame is counted, never raised
-            counters["decode_errors"] += 1
-            return None
-        for sig_name, wanted in plan.match:
-            if values[sig_name] != wanted:
-                counters["frames_skipped"] += 1
-                return None
-        last_t = self._last_sample_t_ns if plan.trigger else plan.last_t_ns
-        if last_t is not None and t_ns < last_t:
-            counters["out_of_order"] += 1
-            return None
-        good, ok = self._extract(plan, values)
-        if not ok:
-            counters["decode_errors"] += 1
-            return None
-        counters["decoded"] += 1
-        plan.last_t_ns = t_ns
-        if plan.counter_signal is not None:
-            count = int(values[plan.counter_signal])
-            if plan.last_counter is not None and count != (plan.last_counter + 1) % plan.counter_modulo:
-                counters["counter_errors"] += 1
-            plan.last_counter = count
-        if not plan.trigger:
-            for sample_field, value in good.items():
-                self._held[sample_field] = _Held(value, t_ns)
-            return None
-        if not plan.needed.issubset(good):
-            return None
-        return self._emit(good, t_ns)
+        return handler(data, t_ns)
 
-    def _extract(self, plan: _MessagePlan, values: dict[str, float]) -> tuple[dict[str, float], bool]:
-        """The valid SI values of a frame by sample field; False if a value is not finite (a decode error)."""
-        good: dict[str, float] = {}
-        out_of_range = faulted = False
-        for src in plan.sources:
-            total = 0.0
-            in_range = True
-            for sig_name in src.signals:
-                total += values[sig_name]
-            if not math.isfinite(total):
-                return good, False
-            if any(values[f] for f in src.faults):
-                faulted = True
-                continue
-            if not src.lo <= total <= src.hi:
-                in_range = False
-            for sig_name, lo, hi in src.dbc_ranges:
-                if not lo <= values[sig_name] <= hi:
-                    in_range = False
-            if not in_range:
-                out_of_range = True
-                continue
-            value = total * src.factor
-            if src.road_wheel:
-                value = steering_wheel_from_road_wheel(self.profile.geometry, value)
-            good[src.sample_field] = value
-        if out_of_range:
-            self.counters["out_of_range"] += 1
-        if faulted:
-            self.counters["fault_flagged"] += 1
-        return good, True
 
-    def _emit(self, fields: dict[str, float], t_ns: int) -> MotionSample:
-        flags = 0
-        kwargs: dict[str, Any] = dict(fields)
-        fresh_ns = self._freshness_ns
-        for held_field in self._held_fields:
-            held = self._held.get(held_field.sample_field)
-            fresh = held is not None and t_ns - held.t_ns <= fresh_ns
-            if held_field.stale_flag:
-                if held is not None:
-                    kwargs[held_field.sample_field] = held.value
-                if not fresh:
-                    flags |= held_field.stale_flag
-            elif fresh and held is not None:
-                kwargs[held_field.sample_field] = held.value
-        last = self._last_sample_t_ns
-        if last is not None and t_ns - last > self._gap_ns:
-            flags |= FLAG_GAP
-            self.counters["gaps"] += 1
-        self._last_sample_t_ns = t_ns
-        self.counters["samples"] += 1
-        return MotionSample(t_ns=t_ns, flags=flags, **kwargs)
+def _handler_source(
+    plan: _MessagePlan,
+    extraction: list[str] | None,
+    var: dict[str, str],
+    held_fields: tuple[_HeldField, ...],
+    freshness_ns: int,
+    gap_ns: int,
+    env: dict[str, Any],
+) -> str:
+    """Python source of ``make()``, which returns the handler of one message plan: ``handler(data, t_ns)``.
+
+    Numbers other than integers (scales, ranges, factors) are put in ``env`` and read by name, so the handler
+    computes with exactly the values the plan holds. ``extraction`` is :func:`extraction_source`'s statements, or
+    None to decode with cantools (``_cantools_decode`` and ``_names`` in ``env``). The state the plan kept (its last
+    time and rolling counter; for the speed message the last sample's time) lives in ``make``'s closure.
+    """
+    state = "last_sample_t" if plan.trigger else "last_t"
+    out = ["def make():", f"    {state} = None", "    last_counter = None", "", "    def handler(data, t_ns):",
+           f"        nonlocal {state}, last_counter"]
+
+    def emit(line: str, depth: int = 2) -> None:
+        out.append("    " * depth + line)
+
+    def const(name: str, value: object) -> str:
+        env[name] = value
+        return name
+
+    emit(f"if len(data) != {plan.length}:")
+    emit("counters['wrong_length'] += 1", 3)
+    emit("return None", 3)
+    if plan.checksum != "none":
+        if plan.checksum != "toyota":  # unreachable: the profile only names known kinds
+            raise ProfileError(f"message {plan.name}: no compiled checksum {plan.checksum!r}")
+        fid = plan.frame_id
+        base = (fid & 0xFF) + ((fid >> 8) & 0xFF) + ((fid >> 16) & 0xFF) + ((fid >> 24) & 0xFF) + plan.length
+        # the same test as checksum.checksum_ok("toyota", ...) for a payload of plan.length bytes
+        emit(f"if data[-1] != ({base} + sum(data[:-1])) & 255:" if plan.length >= 2 else "if True:")
+        emit("counters['checksum_errors'] += 1", 3)
+        emit("return None", 3)
+    emit("try:")
+    if extraction is not None:
+        for line in extraction:
+            emit(line, 3)
+    else:
+        emit("values = _cantools_decode(bytes(data), decode_choices=False, scaling=True)", 3)
+    emit("except Exception:")
+    emit("counters['decode_errors'] += 1", 3)
+    emit("return None", 3)
+    if extraction is None:
+        for i, sig in enumerate(plan.wanted):
+            emit(f"{var[sig]} = values[_names[{i}]]")
+    for k, (sig, wanted) in enumerate(plan.match):
+        emit(f"if {var[sig]} != {const(f'match{k}', wanted)}:")
+        emit("counters['frames_skipped'] += 1", 3)
+        emit("return None", 3)
+    emit(f"if {state} is not None and t_ns < {state}:")
+    emit("counters['out_of_order'] += 1", 3)
+    emit("return None", 3)
+    # values: sum, finite (else a decode error), faults, ranges; g{k} is None when source k's value is bad
+    any_faults = any(src.faults for src in plan.sources)
+    any_ranges = any(src.lo != -_INF or src.hi != _INF or src.dbc_ranges for src in plan.sources)
+    if any_faults:
+        emit("faulted = False")
+    if any_ranges:
+        emit("out_of_range = False")
+    for k, src in enumerate(plan.sources):
+        emit(f"total = 0.0 + {' + '.join(var[s] for s in src.signals)}")
+        emit("if not isfinite(total):")
+        emit("counters['decode_errors'] += 1", 3)
+        emit("return None", 3)
+        checks = []
+        if src.lo != -_INF or src.hi != _INF:
+            checks.append(f"not {const(f'lo{k}', src.lo)} <= total <= {const(f'hi{k}', src.hi)}")
+        for j, (sig, lo, hi) in enumerate(src.dbc_ranges):
+            checks.append(f"not {const(f'dlo{k}_{j}', lo)} <= {var[sig]} <= {const(f'dhi{k}_{j}', hi)}")
+        keyword = "if"
+        if src.faults:
+            emit(f"if {' or '.join(var[f] for f in src.faults)}:")
+            emit(f"g{k} = None", 3)
+            emit("faulted = True", 3)
+            keyword = "elif"
+        if checks:
+            emit(f"{keyword} {' or '.join(checks)}:")
+            emit(f"g{k} = None", 3)
+            emit("out_of_range = True", 3)
+            keyword = "elif"
+        value = f"total * {const(f'factor{k}', src.factor)}"
+        if src.road_wheel:
+            value = f"road_to_steering(geometry, {value})"
+        if keyword == "if":
+            emit(f"g{k} = {value}")
+        else:
+            emit("else:")
+            emit(f"g{k} = {value}", 3)
+    if any_ranges:
+        emit("if out_of_range:")
+        emit("counters['out_of_range'] += 1", 3)
+    if any_faults:
+        emit("if faulted:")
+        emit("counters['fault_flagged'] += 1", 3)
+    emit("counters['decoded'] += 1")
+    if not plan.trigger:
+        emit("last_t = t_ns")
+    if plan.counter_signal is not None:
+        emit(f"count = int({var[plan.counter_signal]})")
+        emit(f"if last_counter is not None and count != (last_counter + 1) % {plan.counter_modulo}:")
+        emit("counters['counter_errors'] += 1", 3)
+        emit("last_counter = count")
+    by_field = {src.sample_field: f"g{k}" for k, src in enumerate(plan.sources)}
+    if not plan.trigger:
+        index = {h.sample_field: i for i, h in enumerate(held_fields)}
+        for k, src in enumerate(plan.sources):
+            emit(f"if g{k} is not None:")
+            emit(f"held[{index[src.sample_field]}] = (g{k}, t_ns)", 3)
+        emit("return None")
+    else:
+        missing = [f for f in sorted(plan.needed) if f not in by_field]
+        if missing:  # a needed field this message does not carry: never a sample
+            emit("return None")
+        elif plan.needed:
+            emit(f"if {' or '.join(f'{by_field[f]} is None' for f in sorted(plan.needed))}:")
+            emit("return None", 3)
+        emit("flags = 0")
+        fields = dict(by_field)
+        for i, h in enumerate(held_fields):
+            emit(f"h = held[{i}]")
+            name = f"h{i}"
+            fields[h.sample_field] = name
+            if h.stale_flag:
+                emit("if h is None:")
+                emit(f"{name} = None", 3)
+                emit(f"flags |= {h.stale_flag}", 3)
+                emit("else:")
+                emit(f"{name} = h[0]", 3)
+                emit(f"if t_ns - h[1] > {freshness_ns}:", 3)
+                emit(f"flags |= {h.stale_flag}", 4)
+            else:
+                emit(f"{name} = h[0] if h is not None and t_ns - h[1] <= {freshness_ns} else None")
+        emit(f"if last_sample_t is not None and t_ns - last_sample_t > {gap_ns}:")
+        emit(f"flags |= {FLAG_GAP}", 3)
+        emit("counters['gaps'] += 1", 3)
+        emit("last_sample_t = t_ns")
+        emit("counters['samples'] += 1")
+        fields.update(t_ns="t_ns", flags="flags")
+        unknown = set(fields) - set(_SAMPLE_ATTRS)
+        if unknown:  # unreachable: SAMPLE_FIELDS names MotionSample attributes
+            raise ProfileError(f"message {plan.name}: no MotionSample field {sorted(unknown)}")
+        # positional, in the dataclass's order (faster than keywords); None for a field without a source
+        emit(f"return MotionSample({', '.join(fields.get(a, 'None') for a in _SAMPLE_ATTRS)})")
+    out += ["", "    return handler", ""]
+    return "\n".join(out)

@@ -63,33 +63,64 @@ def _signal_step(sig: Any, length_bytes: int) -> tuple[str, bool, int, int, int,
     )
 
 
+def extraction_source(
+    message: Any, signal_names: Sequence[str], var_names: Sequence[str], *, data: str = "data", prefix: str = "_fd"
+) -> tuple[list[str], dict[str, Any]]:
+    """Python statements that set each ``var_names[i]`` to the scaled value of signal ``signal_names[i]`` of the
+    payload held in the variable ``data``, and the constants they read (names starting with ``prefix``).
+
+    The statements compute exactly what cantools' decode does for these signals (``raw * scale + offset``, the same
+    Python numbers: an integer scale and offset give an integer); they use the local names ``_vb``, ``_vl`` and
+    ``_r``. The payload must be exactly ``message.length`` bytes. Raises UnsupportedSignal for multiplexed messages
+    and unusual float sizes, and KeyError for an unknown signal name.
+    """
+    if message.is_multiplexed():
+        raise UnsupportedSignal(f"message {message.name} is multiplexed")
+    steps = [_signal_step(message.get_signal_by_name(n), message.length) for n in signal_names]
+    env: dict[str, Any] = {f"{prefix}_unpack32": struct.Struct(">f").unpack,
+                           f"{prefix}_unpack64": struct.Struct(">d").unpack}
+    lines: list[str] = []
+    if any(step[1] for step in steps):
+        lines.append(f"_vb = int.from_bytes({data}, 'big')")
+    if any(not step[1] for step in steps):
+        lines.append(f"_vl = int.from_bytes({data}, 'little')")
+    for i, ((_, big, shift, mask, sign_bit, signed, float_bits, scale, offset), var) in enumerate(
+        zip(steps, var_names, strict=True)
+    ):
+        scale_name, offset_name = f"{prefix}_scale{i}", f"{prefix}_offset{i}"
+        env[scale_name], env[offset_name] = scale, offset
+        raw = f"(({'_vb' if big else '_vl'} >> {shift}) & {mask})"
+        if float_bits:
+            unpack = f"{prefix}_unpack{float_bits}"
+            value = f"{unpack}({raw}.to_bytes({float_bits // 8}, 'big'))[0]"
+            lines.append(f"{var} = {value} * {scale_name} + {offset_name}")
+            continue
+        if signed:
+            lines.append(f"_r = {raw}")
+            lines.append(f"if _r & {sign_bit}:")
+            lines.append(f"    _r -= {mask + 1}")
+            lines.append(f"{var} = _r * {scale_name} + {offset_name}")
+        else:
+            lines.append(f"{var} = {raw} * {scale_name} + {offset_name}")
+    return lines, env
+
+
 def compile_decoder(message: Any, signal_names: Sequence[str] | None = None) -> Decoder:
     """A function ``payload -> {signal: scaled value}`` for the named signals (default all) of a cantools Message.
 
     The payload must be exactly ``message.length`` bytes (the caller checks the DLC). Raises UnsupportedSignal for
-    multiplexed messages and unusual float sizes, and KeyError for an unknown signal name.
+    multiplexed messages and unusual float sizes, and KeyError for an unknown signal name. The function is generated
+    from :func:`extraction_source`, the statements :class:`obu.can.decoder.FrameDecoder` compiles into its plans.
     """
     if message.is_multiplexed():
         raise UnsupportedSignal(f"message {message.name} is multiplexed")
     names = [s.name for s in message.signals] if signal_names is None else list(signal_names)
-    steps = [_signal_step(message.get_signal_by_name(n), message.length) for n in names]
-    need_big = any(s[1] for s in steps)
-    need_little = any(not s[1] for s in steps)
-    unpack = {32: struct.Struct(">f").unpack, 64: struct.Struct(">d").unpack}
-
-    def decode(data: bytes | bytearray) -> dict[str, float]:
-        vb = int.from_bytes(data, "big") if need_big else 0
-        vl = int.from_bytes(data, "little") if need_little else 0
-        out: dict[str, float] = {}
-        for name, big, shift, mask, sign_bit, signed, float_bits, scale, offset in steps:
-            raw = ((vb if big else vl) >> shift) & mask
-            if float_bits:
-                value: float = unpack[float_bits](raw.to_bytes(float_bits // 8, "big"))[0]
-                out[name] = value * scale + offset
-                continue
-            if signed and raw & sign_bit:
-                raw -= mask + 1
-            out[name] = raw * scale + offset
-        return out
-
+    var_names = [f"v{i}" for i in range(len(names))]
+    lines, env = extraction_source(message, names, var_names)
+    env["_names"] = tuple(names)
+    body = "\n".join("    " + line for line in lines)
+    items = ", ".join(f"_names[{i}]: {v}" for i, v in enumerate(var_names))
+    src = f"def decode(data):\n{body}\n    return {{{items}}}\n"
+    exec(compile(src, f"<fastdecode {message.name}>", "exec"), env)  # source built from numbers and our own names only
+    decode: Decoder = env["decode"]
     return decode

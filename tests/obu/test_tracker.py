@@ -178,3 +178,21 @@ def test_bad_duplicate_and_stale_inputs() -> None:
     assert lost.status is PositionStatus.LOST
     assert lost.x_m == pytest.approx(stale.x_m, abs=1e-6)  # no extrapolation beyond stale_after_s
     assert tr.counters["reports"] == len(reports) + 2
+
+
+def test_report_with_the_callers_seq_is_the_same_report_renumbered() -> None:
+    """The daemon numbers every message it sends: ``report(t, seq=s)`` equals ``report(t)`` with seq s, on the wire
+    too, and the tracker's own numbering still advances."""
+    cfg = TrackerConfig(fixes=FIXES, reckoner=PRECISE, association=FIRST)
+    own, given = (Tracker(INDEX, PROFILE, vehicle_id="veh1", config=cfg, params=LEARNED) for _ in range(2))
+    drive(own, OWN[:1], until_x_m=60.0)
+    drive(given, OWN[:1], until_x_m=60.0)
+    t = T0 + 13 * 10**9
+    for k in range(3):  # tracking, then stale (can_timeout), then lost
+        a = own.report(t + k * 2 * 10**9)
+        b = given.report(t + k * 2 * 10**9, seq=10**15 + k)
+        assert b.seq == 10**15 + k and a.seq != b.seq
+        assert b == a.model_copy(update={"seq": b.seq})
+        assert encode(b) == encode(a.model_copy(update={"seq": b.seq}))
+    assert {a.status, b.status} == {PositionStatus.LOST} and a.x_m is not None
+    assert given.report(t + 10**10).seq == own.report(t + 10**10).seq  # own count advanced with a given seq
