@@ -52,6 +52,8 @@ from typing import TypeVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from obu.matching_lanes import LaneSet, band_masses, lane_change
+from obu.matching_search import BoxGrid, refine, segment_boxes
 from obu.reckoning.types import ReckonedState, wrap_angle_rad
 from obu.vehicle import VehicleGeometry
 from road_db.geometry import Polyline
@@ -170,6 +172,8 @@ class _OnSection:
     section_id: str
     s_m: float
     offset_m: float
+    heading_rad: float  # the road's heading at s_m
+    lanes: LaneSet  # at s_m clamped to the section
 
 
 @dataclass(frozen=True, slots=True)
@@ -191,8 +195,10 @@ class MapMatcher:
         self._conns_from: dict[str, list[_ConnGeom]] = {}
         self._continuations: dict[str, list[Connection]] = {}
         self._all_conns: list[_ConnGeom] = []
-        self._boxes = _segment_boxes(index, 2.0 * self.config.max_distance_m + self.config.section_margin_m)
+        self._boxes = BoxGrid(segment_boxes(index, 2.0 * self.config.max_distance_m + self.config.section_margin_m))
         self._off_at: tuple[float, float, float] | None = None
+        self._lane_sets: dict[int, LaneSet] = {}  # id(lanes tuple) -> its LaneSet (which holds the tuple)
+        self._all_lanes: dict[str, tuple[Lane, ...]] = {}  # section id -> its lanes, database order
         pad = self.config.max_connection_offset_m
         for inter in index.db.intersections:
             for conn in inter.connections:
@@ -205,6 +211,7 @@ class MapMatcher:
                 geom = _ConnGeom(conn, line, (min(xs) - pad, min(ys) - pad, max(xs) + pad, max(ys) + pad))
                 self._conns_from.setdefault(conn.from_section, []).append(geom)
                 self._all_conns.append(geom)
+        self._conn_boxes = BoxGrid(np.asarray([g.box for g in self._all_conns], dtype=np.float64).reshape(-1, 4))
 
     # -- state ---------------------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -241,25 +248,40 @@ class MapMatcher:
             return MatchResult(t_ns=t_ns, sigma_across_m=math.sqrt(max(cov_xy[0] + cov_xy[2], 0.0) / 2.0),
                                off_map=True)
         if isinstance(found, _OnSection):
-            return self._on_section(t_ns, dt_s, found.section_id, found.s_m, found.offset_m, cov_xy)
+            return self._on_section(t_ns, dt_s, found, cov_xy)
         return self._on_connection(t_ns, dt_s, x_m, y_m, heading_rad, found.geoms, found.chosen, cov_xy)
 
     # -- geometry search -----------------------------------------------------------------------------------------
+    def _lanes(self, section_id: str, s_m: float) -> LaneSet:
+        """The lanes at ``s_m`` (``RoadIndex.lanes_at``, or all the section's lanes where none exists)."""
+        lanes = self.index.lane_set_at(section_id, s_m)
+        if not lanes:
+            lanes = self._all_lanes.get(section_id) or self._all_lanes.setdefault(
+                section_id, tuple(self.index.section(section_id).lanes))
+        found = self._lane_sets.get(id(lanes))
+        if found is None:
+            found = self._lane_sets[id(lanes)] = LaneSet(lanes, self.config.max_distance_m)
+        return found
+
     def _section_fit(self, section_id: str, x_m: float, y_m: float, heading_rad: float,
-                     s_guess: float) -> tuple[float, float] | None:
-        """``(s, offset)`` if the point lies on the section (within its ends and near its lanes, same direction)."""
+                     s_guess: float) -> _OnSection | None:
+        """The match if the point lies on the section (within its ends and near its lanes, same direction)."""
+        return self._section_fit_s(section_id, x_m, y_m, heading_rad, s_guess)[1]
+
+    def _section_fit_s(self, section_id: str, x_m: float, y_m: float, heading_rad: float,
+                       s_guess: float) -> tuple[float, _OnSection | None]:
+        """:meth:`_section_fit` with the projection's ``s`` (also when it does not fit)."""
         line = self.index.polyline(section_id)
-        s_m, offset_m = _refine(line, x_m, y_m, s_guess)
+        s_m, offset_m, road_h = refine(line, x_m, y_m, s_guess)
         cfg = self.config
         if not (-cfg.section_margin_m <= s_m <= line.length_m + cfg.section_margin_m):
-            return None
-        if math.cos(heading_rad - line.heading_at(s_m)) <= 0.0:
-            return None
-        lanes = self.index.lanes_at(section_id, min(max(s_m, 0.0), line.length_m)) or self.index.section(
-            section_id).lanes
-        lo = min(la.centre_offset_m - la.width_m / 2 for la in lanes) - cfg.max_distance_m
-        hi = max(la.centre_offset_m + la.width_m / 2 for la in lanes) + cfg.max_distance_m
-        return (s_m, offset_m) if lo <= offset_m <= hi else None
+            return s_m, None
+        if math.cos(heading_rad - road_h) <= 0.0:
+            return s_m, None
+        lanes = self._lanes(section_id, min(max(s_m, 0.0), line.length_m))
+        if lanes.fit_lo_m <= offset_m <= lanes.fit_hi_m:
+            return s_m, _OnSection(section_id, s_m, offset_m, road_h, lanes)
+        return s_m, None
 
     def _locate(self, x_m: float, y_m: float, heading_rad: float) -> _Found:
         tr = self._track
@@ -268,16 +290,15 @@ class MapMatcher:
             if found is not None:
                 return found
         elif tr.section_id is not None:
-            fit = self._section_fit(tr.section_id, x_m, y_m, heading_rad, tr.s_m)
+            s_now, fit = self._section_fit_s(tr.section_id, x_m, y_m, heading_rad, tr.s_m)
             if fit is not None:
-                return _OnSection(tr.section_id, *fit)
+                return fit
             length = self.index.section_length_m(tr.section_id)
-            s_now = _refine(self.index.polyline(tr.section_id), x_m, y_m, tr.s_m)[0]
             if s_now > length:
                 for conn in self._continuations.get(tr.section_id, ()):
                     fit = self._section_fit(conn.to_section, x_m, y_m, heading_rad, s_now - length)
                     if fit is not None:
-                        return _OnSection(conn.to_section, *fit)
+                        return fit
                 geoms = self._conns_from.get(tr.section_id, [])
                 chosen = self._best_connection(geoms, x_m, y_m, heading_rad)
                 if chosen is not None:
@@ -295,7 +316,7 @@ class MapMatcher:
             conn = geom.conn
             fit = self._section_fit(conn.to_section, x_m, y_m, heading_rad, s_c - geom.line.length_m)
             if fit is not None:
-                return _OnSection(conn.to_section, *fit)
+                return fit
         return _OnConnection(geoms, chosen)
 
     def _best_connection(self, geoms: list[_ConnGeom], x_m: float, y_m: float,
@@ -306,12 +327,12 @@ class MapMatcher:
         tr = self._track
         for geom in geoms:
             guess = tr.conn_s_m if tr.conn is geom else 0.0
-            s_c, off = _refine(geom.line, x_m, y_m, guess)
+            s_c, off, road_h = refine(geom.line, x_m, y_m, guess)
             if not (-cfg.section_margin_m <= s_c <= geom.line.length_m + cfg.max_distance_m):
                 continue
             if abs(off) > cfg.max_connection_offset_m:
                 continue
-            dh = wrap_angle_rad(heading_rad - geom.line.heading_at(s_c))
+            dh = wrap_angle_rad(heading_rad - road_h)
             if math.cos(dh) <= 0.0:
                 continue
             score = (off / cfg.connection_sigma_m) ** 2 + (dh / cfg.connection_heading_sigma_rad) ** 2
@@ -328,14 +349,13 @@ class MapMatcher:
         here = (x_m, y_m, heading_rad)
         if self._track.conn is None and here == self._off_at:
             return None
-        b = self._boxes
-        near = bool(np.any((b[:, 0] <= x_m) & (x_m <= b[:, 2]) & (b[:, 1] <= y_m) & (y_m <= b[:, 3])))
+        near = bool(self._boxes.containing(x_m, y_m))
         proj = self.index.project(x_m, y_m, heading_rad, max_distance_m=cfg.max_distance_m) if near else None
         if proj is not None:
             fit = self._section_fit(proj.section_id, x_m, y_m, heading_rad, proj.s_m)
             if fit is not None:
-                return _OnSection(proj.section_id, *fit)
-        geoms = [g for g in self._all_conns if g.box[0] <= x_m <= g.box[2] and g.box[1] <= y_m <= g.box[3]]
+                return fit
+        geoms = [self._all_conns[k] for k in self._conn_boxes.containing(x_m, y_m)]
         chosen = self._best_connection(geoms, x_m, y_m, heading_rad)
         if chosen is None:
             self._off_at = here if self._track.conn is None else None
@@ -344,12 +364,17 @@ class MapMatcher:
         return _OnConnection(self._conns_from.get(chosen[0].conn.from_section, geoms), chosen)
 
     # -- beliefs -------------------------------------------------------------------------------------------------
-    def _prior_for(self, section_id: str, lanes: list[Lane], dt_s: float | None) -> dict[str, float] | None:
+    def _prior_for(self, section_id: str, ls: LaneSet, dt_s: float | None) -> dict[str, float] | None:
         """The belief carried into this update (None: no usable prior, start from the evidence alone)."""
         tr = self._track
-        ids = {la.id for la in lanes}
+        lanes, ids = ls.lanes, ls.id_set
         if tr.section_id == section_id and tr.conn is None and tr.belief:
-            prior = dict(tr.belief)
+            if tr.belief.keys() == ids:  # the same lanes as last time (the usual case): no lane ended or opened
+                probs = [_EPS + tr.belief[k] for k in ls.ids]
+                if dt_s:
+                    probs = lane_change(ls, probs, math.exp(-self.config.lane_change_rate_hz * dt_s))
+                return _normalised(dict(zip(ls.ids, probs, strict=True)))
+            prior = tr.belief
         elif tr.conn is not None and tr.conn.conn.to_section == section_id and tr.conn_belief:
             prior = {}
             for geom in self._conns_from.get(tr.conn.conn.from_section, []):
@@ -379,16 +404,8 @@ class MapMatcher:
             nearest = min(lanes, key=lambda la: abs(la.centre_offset_m - gone.centre_offset_m))
             out[nearest.id] += p
         if dt_s:
-            stay = math.exp(-self.config.lane_change_rate_hz * dt_s)
-            moved = dict.fromkeys(out, 0.0)
-            for i, la in enumerate(lanes):
-                p = out[la.id]
-                moved[la.id] += p * stay
-                nbrs = [lanes[j].id for j in (i - 1, i + 1) if 0 <= j < len(lanes)]
-                for nb in nbrs:
-                    moved[nb] += p * (1.0 - stay) / 2.0
-                moved[la.id] += p * (1.0 - stay) / 2.0 * (2 - len(nbrs))
-            out = moved
+            moved = lane_change(ls, [out[k] for k in ls.ids], math.exp(-self.config.lane_change_rate_hz * dt_s))
+            out = dict(zip(ls.ids, moved, strict=True))
         return _normalised(out)
 
     def _weight(self, dt_s: float | None, had_prior: bool) -> float:
@@ -396,21 +413,20 @@ class MapMatcher:
             return 1.0
         return min(1.0, dt_s / self.config.evidence_corr_s)
 
-    def _on_section(self, t_ns: int, dt_s: float | None, section_id: str, s_m: float, offset_m: float,
+    def _on_section(self, t_ns: int, dt_s: float | None, found: _OnSection,
                     cov_xy: tuple[float, float, float]) -> MatchResult:
         index, cfg = self.index, self.config
+        section_id, s_m, offset_m, ls = found.section_id, found.s_m, found.offset_m, found.lanes
         length = index.section_length_m(section_id)
         s_c = min(max(s_m, 0.0), length)
-        road_h = index.polyline(section_id).heading_at(s_c)
+        road_h = found.heading_rad if s_c == s_m else index.polyline(section_id).heading_at(s_c)
         sigma = max(sigma_across_m(cov_xy, road_h), cfg.min_sigma_across_m)
-        lanes = index.lanes_at(section_id, s_c) or list(index.section(section_id).lanes)
-        bands = {la.id: (la.centre_offset_m - la.width_m / 2, la.centre_offset_m + la.width_m / 2) for la in lanes}
-        honest = {k: lane_band_mass(offset_m, sigma, lo, hi) for k, (lo, hi) in bands.items()}
+        lanes, bands, ids = ls.lanes, ls.bands, ls.ids
+        honest = dict(zip(ids, band_masses(ls, offset_m, sigma), strict=True))
         sig_ev = min(sigma, cfg.evidence_sigma_cap_m)
-        evidence = honest if sig_ev == sigma else {
-            k: lane_band_mass(offset_m, sig_ev, lo, hi) for k, (lo, hi) in bands.items()}
+        evidence = honest if sig_ev == sigma else dict(zip(ids, band_masses(ls, offset_m, sig_ev), strict=True))
         in_lane = sum(honest.values())
-        prior = self._prior_for(section_id, lanes, dt_s)
+        prior = self._prior_for(section_id, ls, dt_s)
         w = self._weight(dt_s, prior is not None)
         post = _normalised({k: (1.0 if prior is None else prior[k]) * max(e, _EPS) ** w for k, e in evidence.items()})
         prev = self._track.reported_lane if self._track.section_id == section_id and self._track.conn is None else None
@@ -422,7 +438,7 @@ class MapMatcher:
             lo, hi = bands[prev]
             if lo - cfg.lane_hysteresis_m <= offset_m <= hi + cfg.lane_hysteresis_m:
                 lane_id = prev
-        lane = next(la for la in lanes if la.id == lane_id)
+        lane = ls.lane_of[lane_id]
         if lane_id == best:
             confidence = min(post[lane_id], max(honest[lane_id], _EPS)) if sig_ev < sigma else post[lane_id]
         else:
@@ -450,8 +466,10 @@ class MapMatcher:
         fits: dict[int, tuple[_ConnGeom, float, float, float]] = {}
         for geom in geoms:
             guess = tr.conn_s_m if tr.conn is geom else chosen[1]
-            s_c, off = _refine(geom.line, x_m, y_m, guess)
-            road_h = geom.line.heading_at(min(max(s_c, 0.0), geom.line.length_m))
+            s_c, off, road_h = refine(geom.line, x_m, y_m, guess)
+            s_in = min(max(s_c, 0.0), geom.line.length_m)
+            if s_in != s_c:
+                road_h = geom.line.heading_at(s_in)
             sig = math.hypot(max(sigma_across_m(cov_xy, road_h), cfg.min_sigma_across_m), cfg.connection_sigma_m)
             dh = wrap_angle_rad(heading_rad - road_h)
             beyond = max(-s_c, s_c - geom.line.length_m, 0.0)
@@ -511,34 +529,9 @@ def _containing(bands: dict[str, tuple[float, float]], offset_m: float) -> str:
     return best
 
 
-def _segment_boxes(index: RoadIndex, margin_m: float) -> np.ndarray:
-    """``(n, 4)``: ``xmin, ymin, xmax, ymax`` of every centreline segment grown by its section's lane extent and
-    ``margin_m``: a point outside them all is farther than that from every segment."""
-    rows = []
-    for sid in index.section_ids:
-        sec = index.section(sid)
-        grow = max(abs(la.centre_offset_m) + la.width_m / 2.0 for la in sec.lanes) + margin_m
-        for (xa, ya), (xb, yb) in zip(sec.centreline, sec.centreline[1:], strict=False):
-            rows.append((min(xa, xb) - grow, min(ya, yb) - grow, max(xa, xb) + grow, max(ya, yb) + grow))
-    return np.asarray(rows, dtype=np.float64).reshape(-1, 4)
-
-
 def _normalised(weights: dict[_K, float]) -> dict[_K, float]:
     total = sum(weights.values())
     if total <= 0.0:
         n = len(weights)
         return {k: 1.0 / n for k in weights}
     return {k: v / total for k, v in weights.items()}
-
-
-def _refine(line: Polyline, x_m: float, y_m: float, s_guess: float) -> tuple[float, float]:
-    """Project onto a polyline from a guess (Newton), verified; the exact vectorised projection if it did not
-    converge (a guess far from the point on a curved line)."""
-    s_m, off = line.refine(x_m, y_m, s_guess)
-    px, py = line.point_at(s_m)
-    th = line.heading_at(s_m)
-    along = (x_m - px) * math.cos(th) + (y_m - py) * math.sin(th)
-    inside = 0.0 <= s_m <= line.length_m
-    if (abs(along) > 1e-3 and inside) or abs(off) > 50.0:
-        return line.project_point(x_m, y_m)
-    return s_m, off

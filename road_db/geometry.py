@@ -135,8 +135,8 @@ class Polyline:
     Consecutive duplicate points are dropped; at least two distinct points are required (``ValueError``).
     """
 
-    __slots__ = ("_kappa", "_s_list", "_s_mid", "_s_mid_list", "_seg_len", "_theta", "_theta_list", "_u", "_xy",
-                 "_xy_list", "length_m")
+    __slots__ = ("_kappa", "_kappa_list", "_n_seg", "_s_list", "_s_mid", "_s_mid_list", "_seg_len", "_theta",
+                 "_theta_list", "_u", "_u_list", "_xy", "_xy_list", "length_m")
 
     def __init__(self, points: Sequence[tuple[float, float]] | FloatArray) -> None:
         pts = as_points(points)
@@ -167,6 +167,10 @@ class Polyline:
         self._s_mid_list: list[float] = s_mid.tolist()
         self._theta_list: list[float] = theta.tolist()
         self._xy_list: list[tuple[float, float]] = [(float(x), float(y)) for x, y in pts]
+        # the scalar queries read plain floats (the same values as the arrays): numpy item access is slow
+        self._u_list: list[tuple[float, float]] = [(float(ux), float(uy)) for ux, uy in self._u]
+        self._kappa_list: list[float] = kappa.tolist()
+        self._n_seg = len(seg_len)
 
     # -- read-only views ---------------------------------------------------------------------------------------
     @property
@@ -186,15 +190,15 @@ class Polyline:
 
     # -- scalar queries (pure python: fast for one value) ---------------------------------------------------------
     def _segment_of(self, s_m: float) -> int:
-        n_seg = len(self._s_list) - 1
-        return min(max(bisect_right(self._s_list, s_m) - 1, 0), n_seg - 1)
+        return min(max(bisect_right(self._s_list, s_m) - 1, 0), self._n_seg - 1)
 
     def point_at(self, s_m: float) -> tuple[float, float]:
         """``P(s)``: the point at arc length ``s_m`` (extrapolated along the end segments outside ``[0, length]``)."""
-        i = self._segment_of(s_m)
+        i = min(max(bisect_right(self._s_list, s_m) - 1, 0), self._n_seg - 1)
         x0, y0 = self._xy_list[i]
+        ux, uy = self._u_list[i]
         ds = s_m - self._s_list[i]
-        return x0 + ds * float(self._u[i, 0]), y0 + ds * float(self._u[i, 1])
+        return x0 + ds * ux, y0 + ds * uy
 
     def heading_at(self, s_m: float) -> float:
         """``θ(s)``, radians in ``(-π, π]``: continuous, interpolated between segment midpoints."""
@@ -215,7 +219,7 @@ class Polyline:
         mids = self._s_mid_list
         if s_m < mids[0] or s_m >= mids[-1]:
             return 0.0
-        return float(self._kappa[bisect_right(mids, s_m) - 1])
+        return self._kappa_list[bisect_right(mids, s_m) - 1]
 
     def pose_at(self, s_m: float, offset_m: float = 0.0) -> tuple[float, float, float]:
         """``(x_m, y_m, heading_rad)`` at arc length ``s_m`` and lateral offset ``offset_m`` (left +)."""
@@ -228,22 +232,53 @@ class Polyline:
 
     def refine(self, x_m: float, y_m: float, s_m: float) -> tuple[float, float]:
         """Newton-refine a projection guess ``s_m`` of point ``(x_m, y_m)``; returns ``(s_m, offset_m)``."""
+        s_m, off, _, _ = self.refine_full(x_m, y_m, s_m)
+        return s_m, off
+
+    def refine_full(self, x_m: float, y_m: float, s_m: float) -> tuple[float, float, float, float]:
+        """:meth:`refine` with what a caller checks it by: ``(s_m, offset_m, along_m, heading_rad)``, the along-track
+        residual ``(p - P(s)) · t(θ(s))`` and ``θ(s)`` (wrapped, as :meth:`heading_at`) at the refined ``s_m``.
+
+        The loop is :meth:`point_at`, :meth:`_heading_unwrapped` and :meth:`curvature_at` written out (the same
+        operations, sharing the searches)."""
+        s_list, xy, u, n_last = self._s_list, self._xy_list, self._u_list, self._n_seg - 1
+        mids, thl, kap = self._s_mid_list, self._theta_list, self._kappa_list
+        m0, m1 = mids[0], mids[-1]
         off = 0.0
         for _ in range(_NEWTON_STEPS):
-            px, py = self.point_at(s_m)
-            th = self._heading_unwrapped(s_m)
+            i = min(max(bisect_right(s_list, s_m) - 1, 0), n_last)
+            x0, y0 = xy[i]
+            ux, uy = u[i]
+            ds = s_m - s_list[i]
+            px, py = x0 + ds * ux, y0 + ds * uy
+            if m0 < s_m < m1:
+                j = bisect_right(mids, s_m) - 1
+                f = (s_m - mids[j]) / (mids[j + 1] - mids[j])
+                th = thl[j] + f * (thl[j + 1] - thl[j])
+                kappa = kap[j]
+            elif s_m >= m1:  # (not NaN)
+                th, kappa = thl[-1], 0.0
+            else:
+                th = self._heading_unwrapped(s_m)
+                kappa = self.curvature_at(s_m)
             c, sn = math.cos(th), math.sin(th)
             rx, ry = x_m - px, y_m - py
             along = rx * c + ry * sn
             off = -rx * sn + ry * c
-            denom = max(1.0 - self.curvature_at(s_m) * off, 0.1)
+            denom = max(1.0 - kappa * off, 0.1)
             s_m += along / denom
             if abs(along) < 1e-7:
                 break
-        px, py = self.point_at(s_m)
+        i = min(max(bisect_right(s_list, s_m) - 1, 0), n_last)
+        x0, y0 = xy[i]
+        ux, uy = u[i]
+        ds = s_m - s_list[i]
+        px, py = x0 + ds * ux, y0 + ds * uy
         th = self._heading_unwrapped(s_m)
         off = -(x_m - px) * math.sin(th) + (y_m - py) * math.cos(th)
-        return s_m, off
+        th_w = _wrap(th)
+        along = (x_m - px) * math.cos(th_w) + (y_m - py) * math.sin(th_w)
+        return s_m, off, along, th_w
 
     def project_point(self, x_m: float, y_m: float) -> tuple[float, float]:
         """Project one point: ``(s_m, offset_m)`` (see :meth:`project`)."""

@@ -18,7 +18,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import MappingProxyType
 
 import numpy as np
@@ -37,6 +37,7 @@ DOWNSTREAM_MAX_DEPTH = 4
 HEADING_PENALTY_M = 5.0
 _GRID_CELL_M = 20.0
 _GRID_NEAR_M = 5.0
+_BOUND_SLACK_M = 1e-6  # rounding allowance of _best's cost lower bound (metres; the rounding is ~1e-12)
 
 
 @dataclass(frozen=True, slots=True)
@@ -134,6 +135,9 @@ class RoadIndex:
     _seg_sec: np.ndarray
     _grid_origin: tuple[float, float]
     _grid: Mapping[tuple[int, int], np.ndarray]
+    _sec_extent: FloatArray  # per section (database order): extent_m
+    # interned results of lane_set_at: (section id, bit mask of its bands present) -> lanes (filled on demand)
+    _lane_sets: dict[tuple[str, int], tuple[Lane, ...]] = field(default_factory=dict)
 
     # -- construction --------------------------------------------------------------------------------------------
     @classmethod
@@ -213,6 +217,7 @@ class RoadIndex:
             _section_order=order,
             _seg_a=a, _seg_u=u, _seg_lo=lo_all, _seg_hi=hi_all, _seg_s=s_all, _seg_sec=sec_of,
             _grid_origin=origin, _grid=MappingProxyType(grid),
+            _sec_extent=np.array([entries[i].extent_m for i in order], dtype=np.float64),
         )
 
     @staticmethod
@@ -344,6 +349,23 @@ class RoadIndex:
         """Lanes that exist at ``s_m`` (``start_s_m <= s <= end``), in index order; empty outside the section."""
         return [b.lane for b in self._bands_at(self._entry(section_id), s_m)]
 
+    def lane_set_at(self, section_id: str, s_m: float) -> tuple[Lane, ...]:
+        """:meth:`lanes_at` as a tuple, the same object each time for the same lanes of a section (a caller can key
+        what it derives from the lanes on it, holding on to the tuple)."""
+        entry = self._entry(section_id)
+        mask = 0
+        if not (s_m < -S_TOL_M or s_m > entry.line.length_m + S_TOL_M):  # the tests of _bands_at
+            bit = 1
+            for b in entry.bands:
+                if b.start_s_m - S_TOL_M <= s_m <= b.end_s_m + S_TOL_M:
+                    mask |= bit
+                bit <<= 1
+        key = (section_id, mask)
+        found = self._lane_sets.get(key)
+        if found is None:
+            found = self._lane_sets.setdefault(key, tuple(b.lane for k, b in enumerate(entry.bands) if mask >> k & 1))
+        return found
+
     def lane_at(self, section_id: str, s_m: float, offset_m: float) -> Lane | None:
         """The lane whose band contains ``offset_m`` at ``s_m`` (on a shared edge the lower index wins), or None."""
         return self._lane_in(self._entry(section_id), s_m, offset_m)
@@ -409,9 +431,41 @@ class RoadIndex:
 
     def _best(self, x_m: float, y_m: float, heading_rad: float | None,
               idx: np.ndarray) -> tuple[float, float, _SectionEntry, float] | None:
-        """Best candidate among segments ``idx`` (sorted by section): ``(cost, geometric cost, entry, s guess)``."""
+        """Best candidate among segments ``idx`` (sorted by section): ``(cost, geometric cost, entry, s guess)``.
+
+        Each section's candidate is its nearest segment; the first section (in ``idx`` order) of least cost wins.
+        Sections are scored in the order of a lower bound of their cost, ``|offset| - extent_m`` (the point is at
+        least that far from the lanes), and those whose bound exceeds the best cost found are skipped: the same
+        winner as scoring them all (:meth:`_best_exhaustive`), without scoring the far ones.
+        """
         if len(idx) == 0:
             return None
+        near = self._nearest(x_m, y_m, idx)
+        u, rx, ry, d2, sec = near[1], near[2], near[3], near[5], near[6]
+        bounds = np.flatnonzero(np.diff(sec)) + 1
+        starts = np.concatenate(([0], bounds))
+        finite = math.isfinite(x_m) and math.isfinite(y_m) and (heading_rad is None or math.isfinite(heading_rad))
+        if not finite or not np.all(np.isfinite(d2)):
+            return self._best_exhaustive(x_m, y_m, heading_rad, idx)
+        # each section's first nearest segment (np.argmin per group)
+        mins = np.minimum.reduceat(d2, starts)
+        hit = np.flatnonzero(d2 == np.repeat(mins, np.diff(np.append(starts, len(idx)))))
+        first = hit[np.concatenate(([True], sec[hit[1:]] != sec[hit[:-1]]))]
+        off = u[first, 0] * ry[first] - u[first, 1] * rx[first]
+        lower = np.abs(off) - self._sec_extent[sec[first]]
+        best_cost = math.inf
+        scored: list[tuple[int, tuple[float, float, _SectionEntry, float]]] = []
+        for g in np.argsort(lower, kind="stable").tolist():
+            if lower[g] > best_cost + _BOUND_SLACK_M:
+                break
+            cand = self._score(heading_rad, idx, near, int(first[g]))
+            scored.append((g, cand))
+            best_cost = min(best_cost, cand[0])
+        return min((item for item in scored if item[1][0] == best_cost), key=lambda item: item[0])[1]
+
+    def _nearest(self, x_m: float, y_m: float, idx: np.ndarray) -> tuple[FloatArray, ...]:
+        """Per segment of ``idx``: ``(a, u, rx, ry, t, d2, section index)``, start point, direction, the point
+        relative to the start, its clamped along-segment coordinate and squared distance to the segment."""
         a = self._seg_a[idx]
         u = self._seg_u[idx]
         rx = x_m - a[:, 0]
@@ -419,24 +473,37 @@ class RoadIndex:
         t = np.clip(rx * u[:, 0] + ry * u[:, 1], self._seg_lo[idx], self._seg_hi[idx])
         dx = rx - t * u[:, 0]
         dy = ry - t * u[:, 1]
-        d2 = dx * dx + dy * dy
-        sec = self._seg_sec[idx]
+        return a, u, rx, ry, t, dx * dx + dy * dy, self._seg_sec[idx]
+
+    def _score(self, heading_rad: float | None, idx: np.ndarray, near: tuple[FloatArray, ...],
+               k: int) -> tuple[float, float, _SectionEntry, float]:
+        """``(cost, geometric cost, entry, s guess)`` of the candidate segment ``idx[k]`` (``near``: _nearest's)."""
+        _, u, rx, ry, t, _, sec = near
+        entry = self._sections[self._section_order[int(sec[k])]]
+        s_guess = float(self._seg_s[idx[k]] + t[k])
+        offset = float(u[k, 0] * ry[k] - u[k, 1] * rx[k])
+        geo = self._cost(entry, s_guess, offset)
+        cost = geo
+        if heading_rad is not None:
+            road = entry.line.heading_at(min(max(s_guess, 0.0), entry.line.length_m))
+            cost += HEADING_PENALTY_M * 0.5 * (1.0 - math.cos(heading_rad - road))
+        return cost, geo, entry, s_guess
+
+    def _best_exhaustive(self, x_m: float, y_m: float, heading_rad: float | None,
+                         idx: np.ndarray) -> tuple[float, float, _SectionEntry, float] | None:
+        """:meth:`_best` scoring every section (the reference; used for non-finite input)."""
+        if len(idx) == 0:
+            return None
+        near = self._nearest(x_m, y_m, idx)
+        d2, sec = near[5], near[6]
         bounds = np.flatnonzero(np.diff(sec)) + 1
         starts = [0, *bounds.tolist()]
         ends = [*bounds.tolist(), len(idx)]
         best: tuple[float, float, _SectionEntry, float] | None = None
         for g0, g1 in zip(starts, ends, strict=True):
-            k = g0 + int(np.argmin(d2[g0:g1]))
-            entry = self._sections[self._section_order[int(sec[k])]]
-            s_guess = float(self._seg_s[idx[k]] + t[k])
-            offset = float(u[k, 0] * ry[k] - u[k, 1] * rx[k])
-            geo = self._cost(entry, s_guess, offset)
-            cost = geo
-            if heading_rad is not None:
-                road = entry.line.heading_at(min(max(s_guess, 0.0), entry.line.length_m))
-                cost += HEADING_PENALTY_M * 0.5 * (1.0 - math.cos(heading_rad - road))
-            if best is None or cost < best[0]:
-                best = (cost, geo, entry, s_guess)
+            cand = self._score(heading_rad, idx, near, g0 + int(np.argmin(d2[g0:g1])))
+            if best is None or cand[0] < best[0]:
+                best = cand
         return best
 
     def _finish(self, x_m: float, y_m: float, found: tuple[float, float, _SectionEntry, float],

@@ -30,6 +30,45 @@ PARAMS = slice(IS, IBG + 1)  # the learned calibration parameters
 FloatArray = npt.NDArray[np.float64]
 
 
+# flat indices (row * N_STATE + col) of the block Jacobian's non-identity entries, in _jacobian's value order
+_F_FLAT = np.array([r * N_STATE + c for r, c in (
+    (IW, IW), (IX, IH), (IY, IH), (IX, IS), (IY, IS), (IX, IB), (IY, IB), (IX, IK), (IY, IK), (IX, IBG), (IY, IBG),
+    (IH, IS), (IH, IB), (IH, IK), (IH, IBG))], dtype=np.intp)
+# flat indices of the process noise entries, in propagate_block's value order (all distinct)
+_Q_FLAT = np.array([r * N_STATE + c for r, c in (
+    (IX, IX), (IY, IY), (IX, IY), (IY, IX), (IX, IH), (IH, IX), (IY, IH), (IH, IY), (IH, IH), (IS, IS), (IB, IB),
+    (IK, IK), (IBG, IBG), (IW, IW))], dtype=np.intp)
+
+
+def _jacobian(dx_m: float, dy_m: float, speed_scale: float, a_s: float, a_b: float, a_k: float, a_bg: float,
+              lane_decay: float) -> FloatArray:
+    """F of one block (identity but for the position/heading rows' sensitivities and the lane offset's decay)."""
+    f = np.eye(N_STATE)
+    px, py = -dy_m, dx_m  # perp(d): derivative of the end position w.r.t. the start heading
+    inv_s = 1.0 / speed_scale
+    f.flat[_F_FLAT] = (
+        lane_decay, px, py,
+        dx_m * inv_s + 0.5 * px * a_s, dy_m * inv_s + 0.5 * py * a_s,
+        0.5 * px * a_b, 0.5 * py * a_b,
+        0.5 * px * a_k, 0.5 * py * a_k,
+        0.5 * px * a_bg, 0.5 * py * a_bg,
+        a_s, a_b, a_k, a_bg,
+    )  # fmt: skip
+    return f
+
+
+def _pose_noise(heading_mid_rad: float, var_along_m2: float, var_across_m2: float, var_heading_rad2: float,
+                dist_m: float) -> tuple[float, float, float, float, float, float]:
+    """The block's pose process noise: ``(Qxx, Qyy, Qxy, Qxh, Qyh, Qhh)``."""
+    c, s = math.cos(heading_mid_rad), math.sin(heading_mid_rad)
+    # integrated heading random walk: lateral position variance and its covariance with heading
+    d = abs(dist_m)
+    var_lat = var_across_m2 + var_heading_rad2 * d * d / 3.0
+    cov_lat_h = var_heading_rad2 * d / 2.0
+    return (c * c * var_along_m2 + s * s * var_lat, s * s * var_along_m2 + c * c * var_lat,
+            c * s * (var_along_m2 - var_lat), -s * cov_lat_h, c * cov_lat_h, var_heading_rad2)
+
+
 def propagate_block(
     p: FloatArray,
     *,
@@ -51,46 +90,36 @@ def propagate_block(
 ) -> FloatArray:
     """Return F P F' + Q for one block (see the module docstring); ``q_params`` are the parameter variances added,
     ``lane_decay`` / ``lane_q`` the lane offset's Gauss-Markov decay factor and added variance over the block."""
-    f = np.eye(N_STATE)
-    f[IW, IW] = lane_decay
-    px, py = -dy_m, dx_m  # perp(d): derivative of the end position w.r.t. the start heading
-    f[IX, IH] = px
-    f[IY, IH] = py
-    inv_s = 1.0 / speed_scale
-    f[IX, IS] = dx_m * inv_s + 0.5 * px * a_s
-    f[IY, IS] = dy_m * inv_s + 0.5 * py * a_s
-    f[IX, IB] = 0.5 * px * a_b
-    f[IY, IB] = 0.5 * py * a_b
-    f[IX, IK] = 0.5 * px * a_k
-    f[IY, IK] = 0.5 * py * a_k
-    f[IX, IBG] = 0.5 * px * a_bg
-    f[IY, IBG] = 0.5 * py * a_bg
-    f[IH, IS] = a_s
-    f[IH, IB] = a_b
-    f[IH, IK] = a_k
-    f[IH, IBG] = a_bg
+    f = _jacobian(dx_m, dy_m, speed_scale, a_s, a_b, a_k, a_bg, lane_decay)
     out: FloatArray = f @ p @ f.T
-    c, s = math.cos(heading_mid_rad), math.sin(heading_mid_rad)
-    # integrated heading random walk: lateral position variance and its covariance with heading
-    d = abs(dist_m)
-    var_lat = var_across_m2 + var_heading_rad2 * d * d / 3.0
-    cov_lat_h = var_heading_rad2 * d / 2.0
-    out[IX, IX] += c * c * var_along_m2 + s * s * var_lat
-    out[IY, IY] += s * s * var_along_m2 + c * c * var_lat
-    cross = c * s * (var_along_m2 - var_lat)
-    out[IX, IY] += cross
-    out[IY, IX] += cross
-    out[IX, IH] += -s * cov_lat_h
-    out[IH, IX] += -s * cov_lat_h
-    out[IY, IH] += c * cov_lat_h
-    out[IH, IY] += c * cov_lat_h
-    out[IH, IH] += var_heading_rad2
-    out[IS, IS] += q_params[0]
-    out[IB, IB] += q_params[1]
-    out[IK, IK] += q_params[2]
-    out[IBG, IBG] += q_params[3]
-    out[IW, IW] += lane_q
+    qxx, qyy, qxy, qxh, qyh, qhh = _pose_noise(heading_mid_rad, var_along_m2, var_across_m2, var_heading_rad2, dist_m)
+    out.flat[_Q_FLAT] += (qxx, qyy, qxy, qxy, qxh, qxh, qyh, qyh, qhh, *q_params, lane_q)  # one addition each
     return out
+
+
+def propagate_block_pose(
+    p: FloatArray,
+    *,
+    dx_m: float,
+    dy_m: float,
+    heading_mid_rad: float,
+    speed_scale: float,
+    a_s: float,
+    a_b: float,
+    a_k: float,
+    a_bg: float,
+    var_along_m2: float,
+    var_across_m2: float,
+    var_heading_rad2: float,
+    dist_m: float,
+    lane_decay: float = 1.0,
+) -> tuple[float, ...]:
+    """The ``[x, y, heading]`` block of :func:`propagate_block`, row-major (9 floats), bit-identical to it: the same
+    product F P F', only the pose block's noise added (the same additions, in plain floats)."""
+    f = _jacobian(dx_m, dy_m, speed_scale, a_s, a_b, a_k, a_bg, lane_decay)
+    xx, xy, xh, yx, yy, yh, hx, hy, hh = (f @ p @ f.T)[0:3, 0:3].ravel().tolist()
+    qxx, qyy, qxy, qxh, qyh, qhh = _pose_noise(heading_mid_rad, var_along_m2, var_across_m2, var_heading_rad2, dist_m)
+    return (xx + qxx, xy + qxy, xh + qxh, yx + qxy, yy + qyy, yh + qyh, hx + qxh, hy + qyh, hh + qhh)
 
 
 def fix_jacobian(heading_rad: float, road_heading_rad: float, lever_m: float) -> FloatArray:

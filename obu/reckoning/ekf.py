@@ -292,32 +292,45 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
         cfg = self.config
         lane_decay, lane_q = self._lane_decay()
         d_eff, t_eff = self._bdeff, self._bteff
-        var_h = self._bvh
-        scale_eff = d_eff / abs(self._bds) if self._bds else 1.0
-        var_along = cfg.along_noise_m2pm * d_eff + (cfg.speed_noise_mps * self._s) ** 2 * self._bdt2 * scale_eff
         return cv.propagate_block(
             self._p,
-            dx_m=self._x - self._bx0,
-            dy_m=self._y - self._by0,
-            heading_mid_rad=0.5 * (self._h + self._bh0),
-            speed_scale=self._s,
-            a_s=self._as,
-            a_b=self._ab,
-            a_k=self._ak,
-            a_bg=self._abg,
-            var_along_m2=var_along,
-            var_across_m2=cfg.across_noise_m2pm * d_eff,
-            var_heading_rad2=var_h,
-            dist_m=self._bds,
+            **self._block_motion(lane_decay),
             q_params=(
                 cfg.speed_scale_rw_per_m * d_eff,
                 cfg.steering_offset_rw_rad2pm * d_eff,
                 cfg.understeer_rw_per_m * d_eff,
                 cfg.yaw_rate_bias_rw_rps2ps * t_eff,
             ),
-            lane_decay=lane_decay,
             lane_q=lane_q,
         )
+
+    def _block_motion(self, lane_decay: float) -> dict[str, float]:
+        """The pending block's motion and pose noise: the arguments of :func:`covariance.propagate_block_pose`."""
+        cfg = self.config
+        d_eff = self._bdeff
+        scale_eff = d_eff / abs(self._bds) if self._bds else 1.0
+        var_along = cfg.along_noise_m2pm * d_eff + (cfg.speed_noise_mps * self._s) ** 2 * self._bdt2 * scale_eff
+        return {
+            "dx_m": self._x - self._bx0,
+            "dy_m": self._y - self._by0,
+            "heading_mid_rad": 0.5 * (self._h + self._bh0),
+            "speed_scale": self._s,
+            "a_s": self._as,
+            "a_b": self._ab,
+            "a_k": self._ak,
+            "a_bg": self._abg,
+            "var_along_m2": var_along,
+            "var_across_m2": cfg.across_noise_m2pm * d_eff,
+            "var_heading_rad2": self._bvh,
+            "dist_m": self._bds,
+            "lane_decay": lane_decay,
+        }
+
+    def _pose_cov(self) -> tuple[float, ...]:
+        """The ``[x, y, heading]`` block of :meth:`_block_cov`, row-major, without propagating the rest."""
+        if self._n == 0:
+            return tuple(self._p[0:3, 0:3].ravel().tolist())
+        return cv.propagate_block_pose(self._p, **self._block_motion(self._lane_decay()[0]))
 
     def _flush(self) -> None:
         if self._n:
@@ -440,7 +453,6 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
         """Current state (None before the first sample or fix). Does not change the filter."""
         if self._t_ns < 0:
             return None
-        p = self._block_cov()
         return ReckonedState(
             t_ns=self._t_ns,
             x_m=self._x,
@@ -449,7 +461,7 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
             speed_mps=self._speed,
             yaw_rate_rps=self._yaw_rate,
             distance_m=self._dist,
-            cov_xy_h=tuple(float(v) for v in p[0:3, 0:3].ravel()),
+            cov_xy_h=self._pose_cov(),
         )
 
     def learned(self) -> LearnedParams:

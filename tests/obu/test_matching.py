@@ -202,3 +202,77 @@ def test_matching_with_a_hint_takes_tens_of_microseconds() -> None:
         m.match_point(i * DT_NS, p.x_m, p.y_m, p.heading_rad, COV)
     per_call_us = (time.perf_counter() - t0) / len(poses) * 1e6
     assert per_call_us < 150.0  # ~40 us measured on the development machine
+
+
+def _varied_drive() -> list[tuple[int, float, float, float, tuple[float, float, float]]]:
+    """Points of a drive over the lane drop (merging), the lane gain, a lane change, through an intersection (a
+    left turn), off the map and back, with the covariance widening and narrowing (evidence sigma capped or not)."""
+    pts: list[tuple[int, float, float, float, tuple[float, float, float]]] = []
+    t = 0
+
+    def add(x: float, y: float, h: float, cov: tuple[float, float, float] = COV) -> None:
+        nonlocal t
+        pts.append((t, x, y, h, cov))
+        t += DT_NS
+
+    for s in range(5, 181, 5):  # e_drop: lane 0 merges into lane 1 before it ends at 150 m
+        f = min(max((s - 110) / 30.0, 0.0), 1.0)
+        p = INDEX.pose_at("e_drop", float(s), -8.75 + 3.5 * f)
+        add(p.x_m, p.y_m, p.heading_rad, (0.3, 0.05, 0.2) if s % 20 == 0 else COV)
+    for s in range(2, 180, 6):  # w_add: from lane 1 into the lane that opens at 30 m
+        p = INDEX.pose_at("w_add", float(s), INDEX.lane("w_add_1").centre_offset_m - (2.0 if s > 40 else 0.0))
+        add(p.x_m, p.y_m, p.heading_rad)
+    for s in range(150, 201, 5):
+        p = INDEX.pose_at("e_west", float(s), INDEX.lane("e_west_2").centre_offset_m)
+        add(p.x_m, p.y_m, p.heading_rad)
+    conn = next(c for c in INDEX.connections_from_lane("e_west_2") if c.turn == "left")
+    line = INDEX.connection_polyline(conn)
+    assert line is not None
+    for k in range(1, 12):
+        add(*line.pose_at(line.length_m * k / 12))
+    for s_out in (0.5, 3.0, 10.0, 20.0):
+        p = INDEX.pose_at("n1_out", s_out, INDEX.lane("n1_out_1").centre_offset_m)
+        add(p.x_m, p.y_m, p.heading_rad)
+    add(p.x_m + 500.0, p.y_m + 500.0, 0.0)  # off the map, twice at the same point, then back
+    add(p.x_m + 500.0, p.y_m + 500.0, 0.0)
+    add(p.x_m, p.y_m, p.heading_rad)
+    return pts
+
+
+def test_the_matchers_caches_never_serve_a_stale_value() -> None:
+    """A matcher keeps what it derives from a section's lanes (bands, edges, neighbours) per set of lanes, and the
+    index interns the sets: the same drive matched with those caches emptied before every point (on a separate
+    index) gives the same results, and the lanes weighed are always those that exist at ``s``."""
+    warm = MapMatcher(INDEX)
+    index_cold = RoadIndex.build(INDEX.db)
+    cold = MapMatcher(index_cold)
+    lanes_seen = set()
+    for t, x, y, h, cov in _varied_drive():
+        cold._lane_sets.clear()
+        cold._all_lanes.clear()
+        index_cold._lane_sets.clear()
+        r = warm.match_point(t, x, y, h, cov)
+        assert r == cold.match_point(t, x, y, h, cov)
+        if r.section_id is not None and not r.in_intersection and r.s_m is not None:
+            s_c = min(max(r.s_m, 0.0), INDEX.section_length_m(r.section_id))
+            ids = [k for k, _ in r.lane_probabilities]
+            assert ids == [la.id for la in (INDEX.lanes_at(r.section_id, s_c) or INDEX.section(r.section_id).lanes)]
+            lanes_seen.add((r.section_id, len(ids)))
+    assert {("e_drop", 3), ("e_drop", 2), ("w_add", 2), ("w_add", 3)} <= lanes_seen
+
+
+def test_box_grid_finds_the_boxes_containing_a_point() -> None:
+    import numpy as np
+
+    from obu.matching_search import BoxGrid
+
+    rng = np.random.default_rng(4)
+    lo = rng.uniform(-300.0, 300.0, size=(200, 2))
+    boxes = np.column_stack((lo, lo + rng.uniform(0.0, 120.0, size=(200, 2))))  # xmin, ymin, xmax, ymax
+    grid = BoxGrid(boxes, cell_m=50.0)
+    pts = [tuple(p) for p in rng.uniform(-350.0, 450.0, size=(3000, 2)).tolist()]
+    pts += [(b[0], b[1]) for b in boxes.tolist()] + [(b[2], b[3]) for b in boxes.tolist()]  # on the edges
+    pts += [(math.nan, 0.0), (math.inf, 0.0)]
+    for x, y in pts:
+        want = [k for k, (x0, y0, x1, y1) in enumerate(boxes.tolist()) if x0 <= x <= x1 and y0 <= y <= y1]
+        assert grid.containing(x, y) == want

@@ -364,3 +364,49 @@ def test_fused_leans_on_the_gyro_once_its_bias_is_known() -> None:
     assert f is not None and st is not None
     assert abs(st.heading_rad) > 0.05  # 0.5 deg / 16.9 at the road wheel over 300 m
     assert abs(f.heading_rad) < 0.1 * abs(st.heading_rad)
+
+
+@pytest.mark.parametrize("yaw_source", list(YawSource))
+def test_state_covariance_is_the_pending_block_propagated_after_every_kind_of_change(yaw_source: YawSource) -> None:
+    """state() computes only the pose block of the propagated covariance: bit for bit the block of the full
+    propagation (_block_cov), after samples (within a block and at its end), fixes, pose noise, pose and lane-keeping
+    updates, and a start pose; learned() the parameter sigmas of the same full propagation."""
+    rk = Reckoner(GEOM, ReckonerConfig(yaw_source=yaw_source))
+
+    def check() -> None:
+        st = rk.state()
+        assert st is not None
+        full = rk._block_cov()
+        assert np.array(st.cov_xy_h).tobytes() == np.ascontiguousarray(full[0:3, 0:3]).tobytes()
+        assert rk.learned().sigma_speed_scale == math.sqrt(max(float(full[3, 3]), 0.0))
+
+    samples = [MotionSample(t_ns=i * 20_000_000, wheel_speed_rl_mps=15.0, wheel_speed_rr_mps=15.0,
+                            steering_wheel_angle_rad=0.3 * math.sin(0.05 * i), yaw_rate_rps=0.02 * math.sin(0.05 * i))
+               for i in range(400)]
+    seen = []
+    for i, s in enumerate(samples):
+        rk.step(s)
+        if i == 0:
+            continue
+        check()
+        seen.append(rk._n)
+        t = s.t_ns
+        if i == 50:
+            assert rk.apply_fix(straight_fix(t - 100_000_000, 15.0)).status is not FixStatus.REJECTED_TOO_OLD
+        elif i == 120:
+            rk.add_pose_noise(sigma_xy_m=0.3, sigma_heading_rad=0.01)
+        elif i == 200:
+            st = rk.state()
+            assert st is not None
+            bx, by = st.front_bumper_xy(GEOM)
+            rk.update_pose(t, bx + 0.2, by, st.heading_rad, sigma_along_m=0.5, sigma_across_m=0.3)
+        elif i == 250:
+            st = rk.state()
+            assert st is not None
+            bx, by = st.front_bumper_xy(GEOM)
+            rk.update_lane_keeping(t, bx, by - 0.1, st.heading_rad, sigma_m=0.2, offset_sigma_m=0.3,
+                                   offset_corr_s=5.0, restart=True)
+        elif i == 300:
+            rk.set_pose(1.0, 2.0, 0.3, sigma_along_m=0.5, sigma_across_m=0.2, sigma_heading_rad=0.01)
+        check()
+    assert 0 in seen and max(seen) > 1  # both a committed block (no pending samples) and pending ones were checked

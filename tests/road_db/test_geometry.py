@@ -133,3 +133,44 @@ def test_geodetic_round_trip() -> None:
     assert lon == pytest.approx(121.2147)
     lat, lon = local_to_geodetic(276.6, -50.0, origin)
     assert geodetic_to_local(lat, lon, origin) == pytest.approx((276.6, -50.0), abs=1e-6)
+
+
+def _reference_refine(line: Polyline, x_m: float, y_m: float, s_m: float) -> tuple[float, float]:
+    """Polyline.refine written with the scalar queries (as it first was; the heading unwrapped)."""
+    off = 0.0
+    for _ in range(3):
+        px, py = line.point_at(s_m)
+        th = line._heading_unwrapped(s_m)
+        c, sn = math.cos(th), math.sin(th)
+        rx, ry = x_m - px, y_m - py
+        along = rx * c + ry * sn
+        off = -rx * sn + ry * c
+        s_m += along / max(1.0 - line.curvature_at(s_m) * off, 0.1)
+        if abs(along) < 1e-7:
+            break
+    px, py = line.point_at(s_m)
+    th = line._heading_unwrapped(s_m)
+    return s_m, -(x_m - px) * math.sin(th) + (y_m - py) * math.cos(th)
+
+
+@pytest.mark.parametrize("line", [ARC, Polyline([(0.0, 0.0), (50.0, 10.0)]), Polyline([(0.0, 0.0), (10.0, 0.0),
+                                                                                        (20.0, 5.0)])])
+def test_refine_full_is_the_reference_refine_with_its_check_values(line: Polyline) -> None:
+    """refine / refine_full return the reference Newton projection's (s, offset) bit for bit and, at that s, the
+    along-track residual and heading_at as recomputing them from point_at / heading_at gives; also from guesses far
+    off, beyond the ends and at segment midpoints."""
+    rng = np.random.default_rng(2)
+    mids = [float(v) for v in line.s_vertices_m[:-1] + np.diff(line.s_vertices_m) / 2]
+    for k in range(600):
+        s0, off0 = float(rng.uniform(-20.0, line.length_m + 20.0)), float(rng.normal(0.0, 5.0))
+        x, y, _ = line.pose_at(s0, off0)
+        x, y = x + float(rng.normal(0.0, 0.5)), y + float(rng.normal(0.0, 0.5))
+        guess = mids[k % len(mids)] if k % 5 == 0 else s0 + float(rng.normal(0.0, 3.0 if k % 2 else 30.0))
+        s, off, along, heading = line.refine_full(x, y, guess)
+        assert (s, off) == line.refine(x, y, guess)
+        ref = _reference_refine(line, x, y, guess)
+        assert repr((s, off)) == repr(ref)
+        px, py = line.point_at(s)
+        th = line.heading_at(s)
+        assert heading == th
+        assert along == (x - px) * math.cos(th) + (y - py) * math.sin(th)

@@ -235,3 +235,59 @@ def test_project_is_fast(corridor: RoadIndex) -> None:
         corridor.project(x, y, h)
     per_call_us = (time.perf_counter() - t0) / len(pts) * 1e6
     assert per_call_us < 300.0, f"project() took {per_call_us:.0f} us per call"
+
+
+def test_lane_set_at_is_lanes_at_interned(corridor: RoadIndex) -> None:
+    """lane_set_at is lanes_at as a tuple, the same object for the same lanes and another where the set changes
+    (the lane drop of e_drop at 150 m, the lane gain of w_add at 30 m), also just inside / outside the tolerances."""
+    from road_db.index import S_TOL_M
+
+    for sid in corridor.section_ids:
+        length = corridor.section_length_m(sid)
+        marks = [-1.0, -2 * S_TOL_M, -S_TOL_M, 0.0, length, length + S_TOL_M, length + 2 * S_TOL_M, length + 1.0]
+        for la in corridor.section(sid).lanes:
+            for edge in (la.start_s_m, la.end_s_m if la.end_s_m is not None else length):
+                marks += [edge - 2 * S_TOL_M, edge - S_TOL_M, edge, edge + S_TOL_M, edge + 2 * S_TOL_M]
+        marks += [length * k / 50 for k in range(51)]
+        by_ids: dict[tuple[str, ...], tuple[object, ...]] = {}
+        for s in marks:
+            got = corridor.lane_set_at(sid, s)
+            assert list(got) == corridor.lanes_at(sid, s), (sid, s)
+            key = tuple(la.id for la in got)
+            assert by_ids.setdefault(key, got) is got  # interned: one object per set of lanes
+    assert [la.id for la in corridor.lane_set_at("e_drop", 149.0)] == ["e_drop_0", "e_drop_1", "e_drop_2"]
+    assert [la.id for la in corridor.lane_set_at("e_drop", 151.0)] == ["e_drop_1", "e_drop_2"]
+    assert [la.id for la in corridor.lane_set_at("w_add", 29.0)] == ["w_add_1", "w_add_2"]
+
+
+@pytest.mark.parametrize("which", ["corridor", "ring"])
+def test_pruned_best_section_is_the_exhaustive_one(corridor: RoadIndex, which: str) -> None:
+    """_best skips the sections that cannot win by a lower bound of their cost: the same winner (same object, same
+    floats) as scoring every section, on the grid cells' candidates and on all segments, with and without heading."""
+    from pathlib import Path
+
+    from road_db import default_db_path
+    from road_db.formats.json import load_road_db
+
+    index = corridor if which == "corridor" else RoadIndex.build(
+        load_road_db(Path(default_db_path()).with_name("ring.json")))
+    rng = np.random.default_rng(3)
+    a = index._seg_a
+    lo, hi = a.min(axis=0) - 50.0, a.max(axis=0) + 50.0
+    every = np.arange(len(a))
+    compared = 0
+    for i in range(3000):
+        if i % 2:
+            x, y = (a[rng.integers(len(a))] + rng.normal(0.0, 12.0, size=2)).tolist()
+        else:
+            x, y = rng.uniform(lo, hi).tolist()
+        heading = None if i % 3 == 0 else float(rng.uniform(-math.pi, math.pi))
+        cell = (math.floor((x - index._grid_origin[0]) / 20.0), math.floor((y - index._grid_origin[1]) / 20.0))
+        for idx in (every, index._grid.get(cell)):
+            if idx is None:
+                continue
+            fast, ref = index._best(x, y, heading, idx), index._best_exhaustive(x, y, heading, idx)
+            assert fast is not None and ref is not None
+            assert fast[2] is ref[2] and repr((fast[0], fast[1], fast[3])) == repr((ref[0], ref[1], ref[3]))
+            compared += 1
+    assert compared > 3000
