@@ -213,18 +213,23 @@ def score_run(index: RoadIndex, run_dir: Path, config: TrackerConfig | None = No
 
 
 def run(sizes: Sequence[tuple[int, float, float, int]], keep: Path | None = None,
-        config: TrackerConfig | None = None, verbose: bool = False, returning: bool = False) -> Score:
-    index = RoadIndex.build(load_road_db(default_db_path()))
+        config: TrackerConfig | None = None, verbose: bool = False, returning: bool = False,
+        road_db: Path | None = None) -> Score:
+    db_path = Path(road_db) if road_db is not None else Path(default_db_path())
+    index = RoadIndex.build(load_road_db(db_path))
+    where = "" if road_db is None else f"{db_path.stem}_"
     pooled = Score()
     with tempfile.TemporaryDirectory(prefix="cvis-bench-assoc-") as tmp:
         root = keep if keep is not None else Path(tmp)
         for vehicles, duration_s, headway_s, seed in sizes:
-            name = f"demo_s{seed}" if vehicles == 0 else f"load_n{vehicles}_d{duration_s:g}_h{headway_s:g}_s{seed}"
+            name = f"demo_s{seed}" if vehicles == 0 else \
+                f"{where}load_n{vehicles}_d{duration_s:g}_h{headway_s:g}_s{seed}"
             run_dir = root / name
             sim_s = simulate(index, run_dir, vehicles, duration_s, headway_s, seed)
             t0 = time.perf_counter()
             score = score_run(index, run_dir, config, returning=returning)
-            what = "demo scenario" if vehicles == 0 else f"N={vehicles} {duration_s:g} s headway {headway_s:g} s"
+            what = "demo scenario" if vehicles == 0 else \
+                f"{where.rstrip('_') or 'corridor'} N={vehicles} {duration_s:g} s headway {headway_s:g} s"
             label = (f"{what} seed {seed}"
                      f"{' returning cars' if returning else ''} (sim {sim_s:.0f} s, "
                      f"association {time.perf_counter() - t0:.0f} s wall)")
@@ -245,6 +250,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--duration", type=float, default=None, help="simulated seconds (default: 3.6 s per vehicle)")
     p.add_argument("--headway", type=float, default=1.0)
     p.add_argument("--seeds", type=int, nargs="+", default=[1])
+    p.add_argument("--road-db", type=Path, default=None,
+                   help="road database (default: the bundled corridor; e.g. road_db/data/ring.json)")
     p.add_argument("--keep", type=Path, default=None, help="keep / reuse the simulated runs in this folder")
     p.add_argument("--verbose", action="store_true", help="list every missed crossing")
     p.add_argument("--returning", action="store_true", help="cars that learned their parameters on an earlier trip")
@@ -263,7 +270,9 @@ def main(argv: Sequence[str] | None = None) -> None:
              for n in a.vehicles for s in a.seeds]
     if a.keep is not None:
         a.keep.mkdir(parents=True, exist_ok=True)
-    run(sizes, a.keep, config, verbose=a.verbose, returning=a.returning)
+    if a.road_db is not None and not a.road_db.is_file():
+        p.error(f"--road-db: no such file {a.road_db}")
+    run(sizes, a.keep, config, verbose=a.verbose, returning=a.returning, road_db=a.road_db)
 
 
 if __name__ == "__main__":

@@ -64,22 +64,27 @@ def client_config(endpoint: str) -> zenoh.Config:
 class Collector:
     """Subscribes to ``cvis/v1/position/**`` and ``cvis/v1/calibration/**`` and records everything.
 
-    The zenoh callbacks only decode the payload and put the result on a queue (never blocking, never calling
-    zenoh); :meth:`drain` (any other thread) moves it into :attr:`reports` / :attr:`calibrations` and
-    :attr:`latest`. Undecodable payloads are counted in :attr:`bad`. At most ``max_items`` are kept (then counted
-    in :attr:`dropped`), so memory is bounded.
+    The zenoh callbacks only stamp the arrival time and put the payload on a queue (never blocking, never calling
+    zenoh); :meth:`drain` (any other thread) moves it into the record. Calibration messages are decoded there;
+    position reports -- 2,000 a second at 200 vehicles -- are kept as received bytes (a tenth of a decoded report's
+    memory) and decoded when :attr:`reports` or :attr:`latest` is read (each once): during a load test nothing
+    reads them but the progress line, which reads only the newest report of each vehicle. Undecodable payloads are
+    counted in :attr:`bad` (read it after the reports). At most ``max_items`` are kept (then counted in
+    :attr:`dropped`), so memory is bounded.
     """
 
     def __init__(self, endpoint: str, clock_ns: Callable[[], int] = time.time_ns, max_items: int = 2_000_000) -> None:
         self.endpoint = endpoint
         self._clock_ns = clock_ns
         self.max_items = max_items
-        self._inbox: queue.SimpleQueue[ReceivedReport | ReceivedCalibration | str] = queue.SimpleQueue()
-        self.reports: list[ReceivedReport] = []
+        self._inbox: queue.SimpleQueue[tuple[int, str, bytes, bool]] = queue.SimpleQueue()
+        self._reports: list[ReceivedReport] = []
+        self._raw: list[tuple[int, str, bytes]] = []
+        self._raw_latest: dict[str, tuple[int, str, bytes]] = {}
+        self._latest: dict[str, PositionReport] = {}
         self.calibrations: list[ReceivedCalibration] = []
-        self.latest: dict[str, PositionReport] = {}
-        self.bad = 0
-        self.last_bad = ""
+        self._bad = 0
+        self._last_bad = ""
         self.dropped = 0
         self.session: zenoh.Session | None = None
         self._subs: list[zenoh.Subscriber[None]] = []
@@ -106,42 +111,78 @@ class Collector:
             self.session = None
         self.drain()
 
-    def _on_position(self, sample: zenoh.Sample) -> None:  # a zenoh thread: decode and queue, nothing else
-        t_ns = self._clock_ns()
-        key = str(sample.key_expr)
-        try:
-            self._inbox.put(ReceivedReport(t_ns, key, decode_position_report(sample.payload.to_bytes())))
-        except ProtocolError as exc:
-            self._inbox.put(f"{key}: {exc}")
+    def _on_position(self, sample: zenoh.Sample) -> None:  # a zenoh thread: stamp and queue, nothing else
+        self._inbox.put((self._clock_ns(), str(sample.key_expr), sample.payload.to_bytes(), True))
 
     def _on_calibration(self, sample: zenoh.Sample) -> None:
-        t_ns = self._clock_ns()
-        key = str(sample.key_expr)
-        try:
-            self._inbox.put(ReceivedCalibration(t_ns, key, decode_calibration(sample.payload.to_bytes())))
-        except ProtocolError as exc:
-            self._inbox.put(f"{key}: {exc}")
+        self._inbox.put((self._clock_ns(), str(sample.key_expr), sample.payload.to_bytes(), False))
 
     def drain(self, max_items: int = 1_000_000) -> int:
-        """Move what arrived into the lists (at most ``max_items`` per call); returns how many."""
+        """Move what arrived into the record (at most ``max_items`` per call); returns how many."""
         n = 0
         while n < max_items:
             try:
-                item = self._inbox.get_nowait()
+                t_ns, key, data, is_report = self._inbox.get_nowait()
             except queue.Empty:
                 break
             n += 1
-            if isinstance(item, str):
-                self.bad += 1
-                self.last_bad = item
-            elif len(self.reports) + len(self.calibrations) >= self.max_items:
+            if len(self._reports) + len(self._raw) + len(self.calibrations) >= self.max_items:
                 self.dropped += 1
-            elif isinstance(item, ReceivedReport):
-                self.reports.append(item)
-                self.latest[item.report.vehicle_id] = item.report
+            elif is_report:
+                item = (t_ns, key, data)
+                self._raw.append(item)
+                self._raw_latest[key.rpartition("/")[2]] = item
             else:
-                self.calibrations.append(item)
+                try:
+                    self.calibrations.append(ReceivedCalibration(t_ns, key, decode_calibration(data)))
+                except ProtocolError as exc:
+                    self._note_bad(key, exc)
         return n
+
+    def _note_bad(self, key: str, exc: ProtocolError) -> None:
+        self._bad += 1
+        self._last_bad = f"{key}: {exc}"
+
+    @property
+    def report_count(self) -> int:
+        """Position reports received so far (drained), decoded or not: no decoding."""
+        return len(self._reports) + len(self._raw)
+
+    @property
+    def reports(self) -> list[ReceivedReport]:
+        """Every position report received (drained) so far, in arrival order (decoded now if not yet)."""
+        if self._raw:
+            for t_ns, key, data in self._raw:
+                try:
+                    self._reports.append(ReceivedReport(t_ns, key, decode_position_report(data)))
+                except ProtocolError as exc:
+                    self._note_bad(key, exc)
+            self._raw = []
+        return self._reports
+
+    @property
+    def latest(self) -> dict[str, PositionReport]:
+        """The newest report of each vehicle (by ``vehicle_id``)."""
+        for _t_ns, _key, data in self._raw_latest.values():
+            try:
+                rep = decode_position_report(data)
+            except ProtocolError:
+                continue  # counted when the reports are decoded
+            self._latest[rep.vehicle_id] = rep
+        self._raw_latest = {}
+        return self._latest
+
+    @property
+    def bad(self) -> int:
+        """Undecodable payloads so far (every report decoded first)."""
+        self.reports  # noqa: B018 -- decodes the pending reports, counting the bad ones
+        return self._bad
+
+    @property
+    def last_bad(self) -> str:
+        """The key and error of the last undecodable payload."""
+        self.reports  # noqa: B018
+        return self._last_bad
 
     def query_status(self, role: str, daemon_id: str, timeout_s: float = 5.0, attempts: int = 10) -> Heartbeat | None:
         """The daemon's :class:`Heartbeat`, asking again until it answers (zenoh 1.10 may route a query before the

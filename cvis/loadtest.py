@@ -332,7 +332,7 @@ def run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] | 
                 sampler.mark()
                 marked = True
             t = time.monotonic()
-            n = len(col.reports)
+            n = col.report_count
             if on_progress is not None:
                 on_progress(Progress(system.sim_s(), system.run.duration_s, (n - last_n) / max(t - last_t, 1e-3), n,
                                      len(col.calibrations), sum(1 for r in col.latest.values()

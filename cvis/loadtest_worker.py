@@ -119,6 +119,7 @@ def worker_main(spec: WorkerSpec) -> None:
 
                 profiler = cProfile.Profile(time.thread_time)
                 profiler.enable()
+            loop.begin()
             while not stop.is_set() and time.monotonic() < deadline:
                 t0 = time.monotonic()
                 if spec.can_bus == "virtual":
@@ -127,6 +128,7 @@ def worker_main(spec: WorkerSpec) -> None:
                     n = f.take_unread() if f is not None else None
                     d.step(0.0, poll_bus=n is None or n > 0, frames=n)
                 stop.wait(loop.turn(t0, time.monotonic()))
+            loop.end()
             if profiler is not None and spec.profile_path is not None:
                 profiler.disable()
                 profiler.dump_stats(spec.profile_path)
@@ -147,7 +149,17 @@ class _LoopStats:
         self.tick_s = tick_s
         self.turns = self.overruns = 0
         self.busy_s = self.max_turn_s = 0.0
+        self.thread_cpu_s = self.process_cpu_s = 0.0
         self._next: float | None = None
+        self._cpu0 = (0.0, 0.0)
+
+    def begin(self) -> None:
+        """The loop starts: CPU clocks from here (the loop's thread, the whole process with zenoh's threads)."""
+        self._cpu0 = (time.thread_time(), time.process_time())
+
+    def end(self) -> None:
+        self.thread_cpu_s = time.thread_time() - self._cpu0[0]
+        self.process_cpu_s = time.process_time() - self._cpu0[1]
 
     def turn(self, t0: float, t1: float) -> float:
         """Record a turn from ``t0`` to ``t1``; the seconds to wait before the next."""
@@ -163,7 +175,8 @@ class _LoopStats:
 
     def as_dict(self) -> dict[str, float | int]:
         return {"tick_ms": 1e3 * self.tick_s, "turns": self.turns, "overruns": self.overruns,
-                "busy_s": round(self.busy_s, 3), "max_turn_ms": round(1e3 * self.max_turn_s, 2)}
+                "busy_s": round(self.busy_s, 3), "max_turn_ms": round(1e3 * self.max_turn_s, 2),
+                "loop_thread_cpu_s": round(self.thread_cpu_s, 3), "process_cpu_s": round(self.process_cpu_s, 3)}
 
 
 class WorkerProcess(DaemonProcess):

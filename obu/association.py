@@ -133,7 +133,8 @@ class AssociationConfig(BaseModel):
     group_window_s: float = Field(default=0.5, ge=0.0, description="actuations this close compete")
     acquire_window_s: float = Field(default=2.0, ge=0.0, description="the same while acquiring (pose unknown)")
     decision_delay_s: float = Field(default=0.3, ge=0.0, description="wait this long after arrival for rivals")
-    max_wait_s: float = Field(default=2.0, gt=0.0, description="longest wait for samples to reach the actuation")
+    max_wait_s: float = Field(default=2.0, gt=0.0, description="longest wait for samples to reach the actuation "
+                              "(then rejected samples_late)")
     max_rival_window_s: float = Field(
         default=4.0, gt=0.0, le=4.5,
         description="longest wait for rival crossings (within the reckoner's 5 s history); a vehicle whose gate "

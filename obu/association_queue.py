@@ -7,9 +7,11 @@ applied (pure: no I/O, no clock; every input carries its time). :class:`obu.trac
   narrowed by the odometry-time signature when that applies; ``capped`` when longer than ``max_rival_window_s``:
   then an acceptance would be a guess and an in-gate crossing is ambiguous).
 * :meth:`AssociationQueue.process` decides the messages whose time has come: ``decision_delay_s`` and their window
-  after arrival, and the samples have reached the actuation time (or ``max_wait_s`` has passed). A ready message is
-  gated together with every queued message chained to it within their windows, but only the ready ones are decided
-  (the others wait for their own rivals); a candidate that would be accepted is ambiguous instead when a rival
+  after arrival, and the samples have reached the actuation time. A ready message is gated together with every
+  queued message chained to it within their windows, once the samples have reached all their actuation times, but
+  only the ready ones are decided (the others wait for their own rivals). A message the samples have not reached
+  ``max_wait_s`` after its arrival (CAN late or silent) is rejected ``samples_late``, with its chain: no decision is
+  taken on a pose extrapolated into the future; a candidate that would be accepted is ambiguous instead when a rival
   decided earlier lies within its window (the strong/in-gate rule of :func:`obu.association.decide`).
 * Each candidate is gated (:func:`obu.association.gate`) on the reckoned state at its actuation time and, once the
   vehicle has an own fix at a loop A, on the **odometry-time signature** (:class:`obu.association.OdometryCheck`):
@@ -237,16 +239,36 @@ class AssociationQueue:
         self._last_sample_ns = last_sample_ns
         while self._own and self._own_ready(self._own[0]):
             self._apply_own(self._own.pop(0))
+        self._expire()
+        waiting: set[int] = set()  # groups with a member the samples have not reached yet: decided later
         for _ in range(len(self._pending) + 1):
-            ready = next((p for p in self._pending if self._ready(p)), None)
+            ready = next((p for p in self._pending if id(p) not in waiting and self._ready(p)), None)
             if ready is None:
                 return
             group = self._closure(ready)
+            if not self.paper and not all(self._reached(p) for p in group):
+                waiting.update(id(p) for p in group)
+                continue
             unsettled = {id(p) for p in group if not self._ready(p)}
             for p in group:
                 if id(p) not in unsettled:
                     self._pending.remove(p)
             self._decide(group, unsettled)
+
+    def _expire(self) -> None:
+        """A message whose actuation the samples have not reached ``max_wait_s`` after its arrival (CAN late or
+        silent) is rejected ``samples_late`` with every message chained to it: nothing is decided on a pose
+        extrapolated over the gap (under a host's lag, such guesses took the crossings of the car ahead)."""
+        if self.paper:
+            return
+        for _ in range(len(self._pending)):
+            late = next((p for p in self._pending if not self._reached(p)
+                         and self._now_ns >= p.received_at_ns + self._wait_ns), None)
+            if late is None:
+                return
+            for p in self._closure(late):
+                self._pending.remove(p)
+                self._finish(p.msg, p.received_at_ns, Decision.REJECTED, "samples_late")
 
     def flush(self, now_ns: int, last_sample_ns: int | None) -> None:
         """Decide everything queued now (end of a replay). A group whose rival window reaches past the last motion
@@ -288,14 +310,14 @@ class AssociationQueue:
         self._outcomes.append(out)
         return out
 
+    def _reached(self, p: _Pending) -> bool:
+        """The motion samples have reached the message's actuation time."""
+        return self._last_sample_ns is not None and self._last_sample_ns >= p.msg.actuate_time_ns
+
     def _ready(self, p: _Pending) -> bool:
         if self.paper:
             return True
-        now = self._now_ns
-        if now < p.received_at_ns + max(self._delay_ns, p.window_ns):
-            return False
-        reached = self._last_sample_ns is not None and self._last_sample_ns >= p.msg.actuate_time_ns
-        return reached or now >= p.received_at_ns + self._wait_ns
+        return self._now_ns >= p.received_at_ns + max(self._delay_ns, p.window_ns) and self._reached(p)
 
     def _own_ready(self, own: _OwnFix) -> bool:
         if self.paper:
