@@ -82,3 +82,42 @@ def test_without_the_odometry_signature_both_second_crossings_are_ambiguous(run_
         platoon = [o for o in outcomes if o.loop_id == "lp_e_drop_2"
                    and caused[(o.loop_id, o.actuate_time_ns)][0] in OWN_LOOPS]
         assert [o.decision for o in platoon] == [Decision.AMBIGUOUS] * 2, (vid, platoon)
+
+
+def test_a_crossing_the_samples_have_not_reached_is_never_decided_on_an_extrapolated_pose(run_dir: Path) -> None:
+    """A host falling behind: p1's CAN samples stop 0.3 s before its own e_drop crossing while its calibration has
+    arrived; once max_wait_s has passed the crossing is rejected ``samples_late`` -- not accepted (nor rejected) on
+    the pose extrapolated over the gap -- and the samples that come later do not revive it."""
+    caused = {(a.loop_id, a.on_time_ns): a.vehicle_ids for a in load_actuations(run_dir)}
+    (own_t,) = [t for (loop, t), ids in caused.items() if loop == "lp_e_drop_2" and ids == ("p1",)]
+    hint = start_hints(run_dir, INDEX)["p1"]
+    base = TrackerConfig()
+    assoc = base.association.model_copy(update={"acquire": AcquireMode.HINT, "start_section_id": hint.section_id,
+                                                 "start_lane_id": hint.lane_id})
+    profile = find_profile("cvis_sim_car")
+    tracker = Tracker(INDEX, profile, vehicle_id="p1", config=base.model_copy(update={"association": assoc}))
+    msgs = sorted(_messages(run_dir), key=lambda m: m.actuate_time_ns)
+    samples = list(iter_log_samples(profile, run_dir / "can" / "p1.log"))
+    stop_ns = own_t - 300_000_000
+    mi = 0
+    for s in samples:  # everything before the gap, in time order, as a replay feeds it
+        if s.t_ns > stop_ns:
+            break
+        while mi < len(msgs) and msgs[mi].actuate_time_ns + 5_000_000 < s.t_ns:
+            tracker.on_calibration(msgs[mi], msgs[mi].actuate_time_ns + 5_000_000)
+            mi += 1
+        tracker.on_sample(s)
+    before = {(o.loop_id, o.actuate_time_ns): o for o in tracker.drain_outcomes()}
+    assert before[("lp_e_link_2", next(t for (lp, t), ids in caused.items() if lp == "lp_e_link_2"
+                                       and ids == ("p1",)))].decision is Decision.ACCEPTED
+    own = next(m for m in msgs if m.loop_id == "lp_e_drop_2" and m.actuate_time_ns == own_t)
+    tracker.on_calibration(own, own_t + 5_000_000)  # arrives; the samples are 0.3 s behind it
+    tracker.report(own_t + 5_000_000 + 2_100_000_000)  # the host's clock moves on past max_wait_s
+    late = [o for o in tracker.drain_outcomes() if o.actuate_time_ns == own_t]
+    assert [(o.decision, o.reason) for o in late] == [(Decision.REJECTED, "samples_late")]
+    for s in samples:
+        if s.t_ns > stop_ns:
+            tracker.on_sample(s)
+    tracker.flush(samples[-1].t_ns)
+    assert not [o for o in tracker.drain_outcomes() if o.actuate_time_ns == own_t]
+    assert tracker.counters.get("rejected.samples_late", 0) >= 1  # with the messages chained to it
