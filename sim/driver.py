@@ -402,13 +402,22 @@ class Driver:
         return None
 
     def _lane_end_obstacle(self) -> Leader | None:
-        """Stop before the end of a dropped lane when the forced merge has not happened yet."""
+        """Stop before the end of a dropped lane when the forced merge has not happened yet -- and before the end of
+        the section (its stop line) while still out of the lane the route leaves it by: a mandatory change that a
+        car alongside keeps blocking is made behind it once this driver has slowed down, instead of the car
+        following its connection from the wrong lane, across the other's path."""
         leg = self.leg
         if leg.kind != "section" or self.lane_id is None or self._change is not None:
             return None
         end = lane_end_s_m(self.index, self.lane_id)
         if end >= leg.s_end_m - 1e-6:
-            return None
+            exit_lane = leg.exit_lane_id
+            if exit_lane is None or exit_lane == self.lane_id:
+                return None
+            direction = 1 if self.index.lane(exit_lane).index > self.index.lane(self.lane_id).index else -1
+            if adjacent_lane(self.index, self.lane_id, direction, self.loc.s_m) is None:
+                return None  # no way to the exit lane from here: nothing to wait for
+            end = leg.stop_line_s_m if leg.stop_line_s_m is not None else leg.s_end_m
         return Leader(end - (self.loc.s_m + self.front_overhang_m) - 3.0 + self.params.min_gap_m, 0.0)
 
     def target_speed_mps(self) -> float:

@@ -110,3 +110,39 @@ def test_bad_options_and_databases_that_cannot_host_the_traffic_are_named(tmp_pa
     save_road_db(bare, tmp_path / "bare.json")
     with pytest.raises(ValueError, match=r"has no spawn point .* cannot host the load scenario"):
         load_scenario(RoadIndex.build(load_road_db(tmp_path / "bare.json")), 0, vehicles=5)
+
+
+def _closest_bodies(run: Path, step_s: float = 0.25) -> tuple[float, str, str, float]:
+    """(time s, car, car, metres) of the two cars whose rear-axle centres came closest in the run's truth."""
+    import numpy as np
+
+    truth = {p.stem: np.load(p) for p in sorted((run / "truth").glob("*.npz"))}
+    summary = json.loads((run / "summary.json").read_text(encoding="utf-8"))
+    best = (0.0, "", "", float("inf"))
+    for t_s in np.arange(step_s, float(summary["duration_s"]), step_s):
+        t_ns = DEFAULT_T0_NS + int(t_s * 1e9)
+        ids, pts = [], []
+        for vid, tr in truth.items():
+            i = int(np.searchsorted(tr["t_ns"], t_ns))
+            if 0 < i < len(tr["t_ns"]) and abs(int(tr["t_ns"][i]) - t_ns) < 50_000_000:
+                ids.append(vid)
+                pts.append((float(tr["x_m"][i]), float(tr["y_m"][i])))
+        if len(pts) < 2:
+            continue
+        xy = np.asarray(pts)
+        d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+        np.fill_diagonal(d, np.inf)
+        i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+        if d[i, j] < best[3]:
+            best = (float(t_s), ids[i], ids[j], float(d[i, j]))
+    return best
+
+
+def test_a_blocked_mandatory_lane_change_waits_behind_instead_of_cutting_across(tmp_path: Path) -> None:
+    """Seed 1 of the ring at 100 cars: a platoon follower (v0066) whose change into its leader's lane was blocked by
+    the leader alongside reached junction J2 in the wrong lane and followed its connection from the other lane,
+    through the leader (0.6 m apart, centre to centre). Now it slows before the stop line and merges behind."""
+    sc = load_scenario(RING, 1, vehicles=100, duration_s=30.0)
+    write_run(RING, sc, tmp_path / "run")
+    t_s, a, b, d_m = _closest_bodies(tmp_path / "run")
+    assert d_m > 2.5, f"{a} and {b} {d_m:.2f} m apart at {t_s:.2f} s"
