@@ -5,8 +5,9 @@ simulated into a temporary sim run directory (:func:`sim.demo_scenario.write_run
 actuation becomes its calibration message with the RSU core (:func:`rsu.replay.build_messages`, sent 5 ms after the
 actuation), and one :class:`obu.tracker.Tracker` per vehicle (the daemon's configuration: start hint of its first
 loop row, method ``ours``, no learned parameters: a car on its first trip) replays its CAN log together with
-**every** vehicle's calibration messages (:func:`obu.replay.run_replay`, delivered ``LATENCY_MS`` after sending: a
-superset of what the daemon's section subscriptions would hear). All times are on the sim clock.
+the calibration messages its daemon would hear (:func:`obu.replay.run_replay`, delivered ``LATENCY_MS`` after
+sending, only those of the sections :mod:`obu.subscriptions` subscribes to, following the reports as the daemon
+does: on a large map every message of every RSU would flood the OBU's queue). All times are on the sim clock.
 
 Each vehicle's accepted crossings are scored against the truth (``actuation_truth.jsonl``) with
 :func:`cvis.scoring.score_association`: **correct** (its own crossing accepted), **wrong** (another car's), **missed**
@@ -42,6 +43,7 @@ from obu.can.source import iter_log_samples
 from obu.profile import find_profile
 from obu.reckoning.types import LearnedParams
 from obu.replay import run_replay
+from obu.subscriptions import initial_sections, sections_to_subscribe
 from obu.tracker import Tracker, TrackerConfig
 from protocol.calibration import CalibrationMessage
 from road_db import default_db_path
@@ -141,19 +143,42 @@ def calibration_messages(index: RoadIndex, run_dir: Path) -> list[CalibrationMes
     return build_messages(index, acts)
 
 
+class _Subscriptions:
+    """The sections an OBU daemon listens to (:mod:`obu.subscriptions`, default settings), following its reports:
+    the start hint's section and those downstream at first, then the matched section's (and the one just left)."""
+
+    def __init__(self, index: RoadIndex, start_section_id: str | None) -> None:
+        self.index = index
+        self.current: str | None = None
+        self.sections = initial_sections(index, start_section_id)
+
+    def follow(self, section_id: str | None) -> None:
+        if section_id is None or section_id == self.current:
+            return
+        self.sections = sections_to_subscribe(self.index, section_id, previous=self.current)
+        self.current = section_id
+
+    def hears(self, msg: CalibrationMessage) -> bool:
+        return self.sections is None or msg.section_id in self.sections
+
+
 def _replay(index: RoadIndex, run_dir: Path, vid: str, config: TrackerConfig, msgs: Sequence[CalibrationMessage],
             params: LearnedParams | None) -> Tracker:
+    """One OBU core over its CAN log, hearing the messages of the sections its daemon would subscribe to."""
     profile = find_profile("cvis_sim_car")
     tracker = Tracker(index, profile, vehicle_id=vid, config=config, params=params)
     samples = iter_log_samples(profile, run_dir / "can" / f"{vid}.log")
-    for _ in run_replay(tracker, samples, msgs, rate_hz=10.0, latency_ns=round(LATENCY_MS * 1e6)):
-        pass
+    subs = _Subscriptions(index, config.association.start_section_id)
+    for rep in run_replay(tracker, samples, msgs, rate_hz=10.0, latency_ns=round(LATENCY_MS * 1e6),
+                          hears=subs.hears):
+        subs.follow(rep.section_id)
     return tracker
 
 
 def score_run(index: RoadIndex, run_dir: Path, config: TrackerConfig | None = None, *,
               returning: bool = False) -> Score:
-    """Every vehicle's OBU core over its CAN log and all calibration messages; scored against the truth.
+    """Every vehicle's OBU core over its CAN log and the calibration messages of the sections it subscribes to (as
+    its daemon would); scored against the truth.
 
     ``returning``: each vehicle first drives the run once hearing only its own crossings' messages (an earlier
     trip on which it calibrated: its state file), and is scored on a second drive that starts from the parameters

@@ -20,7 +20,7 @@ is what runs on the road.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -82,8 +82,11 @@ def run_replay(
     *,
     rate_hz: float = 10.0,
     latency_ns: int = 0,
+    hears: Callable[[CalibrationMessage], bool] | None = None,
 ) -> Iterator[PositionReport]:
-    """Merge samples and calibrations by time through ``tracker``; yield its reports at ``rate_hz`` (pure)."""
+    """Merge samples and calibrations by time through ``tracker``; yield its reports at ``rate_hz`` (pure).
+    ``hears``: whether the vehicle receives a message when it is due (e.g. the daemon's section subscriptions,
+    which follow the reports yielded so far); a message it does not hear is dropped."""
     if not rate_hz > 0.0:
         raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
     period_ns = max(round(1e9 / rate_hz), 1)
@@ -99,7 +102,8 @@ def run_replay(
             at = msg.sent_at_ns + latency_ns
             if at > until_ns or (at == until_ns and not inclusive):
                 return
-            tracker.on_calibration(msg, at)
+            if hears is None or hears(msg):
+                tracker.on_calibration(msg, at)
             qi += 1
 
     for sample in samples:
