@@ -4,8 +4,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -14,12 +12,12 @@ import pytest
 import zenoh
 
 from cvis.net import ZenohSettings, zenoh_config
-from obu.can_feed import FeedHub, first_frame_t_ns, iter_log_frames
+from obu.can_feed import FeedHub, iter_log_frames
 from obu.daemon import ObuDaemon
 from obu.settings import load_resources, load_settings
 from tests.conftest import free_tcp_port
+from tests.obu.polling import check_polled_counters, simulate_two_car_platoon
 
-REPO = Path(__file__).resolve().parents[2]
 T0_S = 1_700_000_000.0
 
 
@@ -116,14 +114,11 @@ def test_a_broken_log_stops_its_own_feed_only(tmp_path: Path) -> None:
 def test_polling_obus_fed_by_one_hub_read_only_their_own_frames(tmp_path: Path) -> None:
     """Two OBU daemons on one session, no Notifier threads, one hub: the host's loop as a load-test worker's."""
     out = tmp_path / "sim"
-    subprocess.run([sys.executable, "-m", "cvis", "sim", "run", "--scenario", "platoon", "--option", "vehicles=2",
-                    "--duration", "8", "--out", str(out), "-q", "--truth-format", "npz"], check=True, cwd=REPO,
-                   capture_output=True, timeout=60)
+    first_ns = simulate_two_car_platoon(out)
     port = free_tcp_port()
     conf = zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{port}"]))
     hub = FeedHub(late_after_ns=500_000_000)  # a loop of 20 ms turns on a busy machine
     epoch = time.time_ns() + 300_000_000
-    first_ns = first_frame_t_ns(out / "can" / "car0.log")  # the first car departs 4 s into the run
     with zenoh.open(conf) as session:
         daemons = []
         for vid in ("car0", "car1"):
@@ -149,7 +144,4 @@ def test_polling_obus_fed_by_one_hub_read_only_their_own_frames(tmp_path: Path) 
                 d.close()
             hub.close()
     assert hub.done
-    for vid, c in counters.items():
-        assert c["feed_frames_sent"] > 500 and c["frames"] == c["feed_frames_sent"], (vid, c)
-        assert c["samples"] > 120 and c["reports_published"] >= 30, (vid, c)
-        assert c["feed_late_frames"] == 0 and c["can_callback_errors"] == 0, (vid, c)
+    check_polled_counters(counters)

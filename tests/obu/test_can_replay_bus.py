@@ -4,8 +4,6 @@ before a frame is built, a broken log, python-can's Notifier and interface regis
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -16,12 +14,12 @@ import zenoh
 
 from cvis.net import ZenohSettings, zenoh_config
 from obu.can.replay_bus import ReplayBus
-from obu.can_feed import FeedError, first_frame_t_ns
+from obu.can_feed import FeedError
 from obu.daemon import ObuDaemon
 from obu.settings import load_resources, load_settings
 from tests.conftest import free_tcp_port
+from tests.obu.polling import check_polled_counters, simulate_two_car_platoon
 
-REPO = Path(__file__).resolve().parents[2]
 T0_NS = 1_700_000_000 * 10**9
 
 
@@ -146,13 +144,10 @@ def test_python_can_finds_it_by_interface_name(tmp_path: Path) -> None:
 def test_polling_obus_read_their_logs_as_buses(tmp_path: Path) -> None:
     """Two OBU daemons on one session, no Notifier threads, no feeder: the load-test worker's loop."""
     out = tmp_path / "sim"
-    subprocess.run([sys.executable, "-m", "cvis", "sim", "run", "--scenario", "platoon", "--option", "vehicles=2",
-                    "--duration", "8", "--out", str(out), "-q", "--truth-format", "npz"], check=True, cwd=REPO,
-                   capture_output=True, timeout=60)
+    first_ns = simulate_two_car_platoon(out)
     port = free_tcp_port()
     conf = zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{port}"]))
     epoch = time.time_ns() + 300_000_000
-    first_ns = first_frame_t_ns(out / "can" / "car0.log")  # the first car departs 4 s into the run
     with zenoh.open(conf) as session:
         daemons = []
         for vid in ("car0", "car1"):
@@ -175,7 +170,4 @@ def test_polling_obus_read_their_logs_as_buses(tmp_path: Path) -> None:
         finally:
             for d in daemons:
                 d.close()
-    for vid, c in counters.items():
-        assert c["feed_frames_sent"] > 500 and c["frames"] == c["feed_frames_sent"], (vid, c)
-        assert c["samples"] > 120 and c["reports_published"] >= 30, (vid, c)
-        assert c["feed_late_frames"] == 0 and c["can_callback_errors"] == 0, (vid, c)
+    check_polled_counters(counters)
