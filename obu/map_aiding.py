@@ -311,14 +311,14 @@ class MapAider:
         return False
 
     # -- measurements ------------------------------------------------------------------------------------------------
-    def _heading_update(self, reckoner: Reckoner, st: ReckonedState, at: tuple[float, float, float, float],
-                        sigma_rad: float, widen: bool) -> FixResult:
+    def _heading_update(self, reckoner: Reckoner, st: ReckonedState,
+                        at: tuple[float, float, float, float, float], sigma_rad: float, widen: bool) -> FixResult:
         """"The body is parallel to the lane" (heading only); ``widen``: on a gate rejection widen the covariance to
         cover the innovation and apply (see the module docstring)."""
-        cx, cy, road_h, body_h = at
+        cx, cy, road_h, body_h, body_kappa = at
         gate = self.config.gate_mahalanobis
         res = reckoner.update_pose(st.t_ns, cx, cy, road_h, heading_rad=body_h, sigma_heading_rad=sigma_rad,
-                                   gate_mahalanobis=gate)
+                                   gate_mahalanobis=gate, heading_curvature_per_m=body_kappa)
         if res.applied or not widen or not math.isfinite(res.innovation_heading_rad):
             return res
         self.counters["aid_reestimate_widened"] += 1
@@ -327,7 +327,7 @@ class MapAider:
         dist_m = max(st.distance_m - self._ref_dist_m, 0.0)
         reckoner.add_pose_noise(sigma_xy_m=0.5 * nu * dist_m, sigma_heading_rad=math.sqrt(max(add_h2, 0.0)))
         return reckoner.update_pose(st.t_ns, cx, cy, road_h, heading_rad=body_h, sigma_heading_rad=sigma_rad,
-                                    gate_mahalanobis=gate)
+                                    gate_mahalanobis=gate, heading_curvature_per_m=body_kappa)
 
     def _band_update(self, reckoner: Reckoner, st: ReckonedState, m: MatchResult) -> None:
         """Turning out of an intersection into a lane the map resolves by itself (e.g. the only lane): the bumper
@@ -388,6 +388,10 @@ class MapAider:
         line = self.index.polyline(m.section_id)
         s_body = min(max(m.s_m - 0.5 * self._lever, 0.0), line.length_m)
         body_h = line.heading_at(s_body)
+        # the lane heading there turns with the position along the road (on a curve an along-track error is a
+        # heading error of the measurement): curvature of the path at the vehicle's offset from the reference line
+        kappa = line.curvature_at(s_body)
+        body_kappa = kappa / max(1.0 - kappa * (m.offset_m or 0.0), 0.1)
         dh = wrap_angle_rad(body_h - st.heading_rad)
         off = m.lateral_offset_m
         # manoeuvre: turning against the lane (yaw rate beyond the road's), a heading change against the lane
@@ -419,7 +423,7 @@ class MapAider:
             self._lane_kept = False
             return AidOutcome(t, "suspended", -off, dh)
         self._dh_ref += (dh - self._dh_ref) * min(1.0, dt_check_s / cfg.heading_ref_s)
-        return self._update(reckoner, matcher, st, m, speed, body_h, dh)
+        return self._update(reckoner, matcher, st, m, speed, (body_h, body_kappa), dh)
 
     def _resolved(self, m: MatchResult) -> bool:
         """The matched lane is resolved for a lateral measurement (see the module docstring)."""
@@ -431,9 +435,10 @@ class MapAider:
         return lane == m.lane_id and posterior >= cfg.lane_resolve_probability
 
     def _update(self, reckoner: Reckoner, matcher: MapMatcher, st: ReckonedState, m: MatchResult, speed: float,
-                body_h: float, dh: float) -> AidOutcome:
+                body: tuple[float, float], dh: float) -> AidOutcome:
         cfg = self.config
         t = st.t_ns
+        body_h, body_kappa = body
         off = m.lateral_offset_m or 0.0
         resolved = self._resolved(m)
         if not resolved:
@@ -456,7 +461,7 @@ class MapAider:
         cx, cy = bx + off * math.sin(road_h), by - off * math.cos(road_h)
         if self._reestimate or not resolved:
             widen = self._reestimate
-            res = self._heading_update(reckoner, st, (cx, cy, road_h, body_h), sig_head, widen)
+            res = self._heading_update(reckoner, st, (cx, cy, road_h, body_h, body_kappa), sig_head, widen)
             self._lane_kept = False
             if not res.applied:
                 return self._rejected(reckoner, res)
@@ -488,6 +493,7 @@ class MapAider:
         else:
             res = reckoner.update_pose(t, cx, cy, road_h, sigma_across_m=sig_lat,
                                        heading_rad=body_h if cfg.use_heading else None,
+                                       heading_curvature_per_m=body_kappa,
                                        sigma_heading_rad=sig_head if cfg.use_heading else None,
                                        gate_mahalanobis=cfg.gate_mahalanobis)
         if not res.applied:

@@ -36,7 +36,8 @@ class PoseMeasurement:
     """A pose measurement kept for replay: rows are (component, sigma), component 0 along ``direction``, 1 across
     it, 2 heading; ``lever_m`` from the rear-axle centre to the measured point along the heading. ``lane`` True: the
     across row also contains the lane offset state (:meth:`PoseMixin.update_lane_keeping`), with its model
-    ``lane_sigma_m`` / ``lane_corr_s``, restarted first when ``restart``."""
+    ``lane_sigma_m`` / ``lane_corr_s``, restarted first when ``restart``. ``curvature_per_m``: the measured heading
+    is a road's heading at the vehicle's position, which turns by that much per metre along ``direction``."""
 
     t_ns: int
     x_m: float
@@ -50,6 +51,7 @@ class PoseMeasurement:
     restart: bool = False
     lane_sigma_m: float = 0.0
     lane_corr_s: float = 0.0
+    curvature_per_m: float = 0.0
 
 
 def _check_positive(where: str, name: str, value: float) -> None:
@@ -139,6 +141,7 @@ class PoseMixin:
         sigma_heading_rad: float | None = None,
         point: str = "front_bumper",
         gate_mahalanobis: float | None = None,
+        heading_curvature_per_m: float = 0.0,
     ) -> FixResult:
         """A generic pose measurement at the current time ``t_ns`` (the last sample's; anything else raises).
 
@@ -149,6 +152,15 @@ class PoseMixin:
         ``sigma_across_m``. Gated when ``gate_mahalanobis`` is given (rejected above it; nothing changes). The
         measurement is kept in the history and re-applied when a later loop fix rewinds past it. Returns a
         :class:`FixResult` (innovations: measured minus predicted; status ``applied`` or ``rejected_gate``).
+
+        ``heading_curvature_per_m`` (1/m, left +): the measured heading is not a constant but the road's heading
+        where the vehicle is ("parallel to the lane"), and on a curve that heading moves with the vehicle's position
+        along ``direction_rad``. The heading row then also depends on the position (``d heading_meas / d along =
+        curvature``), so that an along-track uncertainty of sigma metres counts as ``curvature * sigma`` of heading
+        uncertainty and the update shares the innovation between the heading and the position along the curve,
+        as the covariance says, instead of putting it all on the heading (and, through their correlation, a wrong
+        shift along). The position is the rear-axle centre's (the body point's dependence on the heading, second
+        order for a body parallel to the road, is left out).
         """
         self._check_now("update_pose", t_ns, x_m, y_m, direction_rad)
         if point not in ("front_bumper", "rear_axle"):
@@ -165,8 +177,11 @@ class PoseMixin:
             raise ValueError("Reckoner.update_pose: no component to measure (give at least one sigma)")
         if heading_rad is not None and not math.isfinite(heading_rad):
             raise ValueError("Reckoner.update_pose: measurement values must be finite")
+        if not math.isfinite(heading_curvature_per_m):
+            raise ValueError("Reckoner.update_pose: heading_curvature_per_m must be finite")
         meas = PoseMeasurement(t_ns, x_m, y_m, direction_rad, heading_rad or 0.0, tuple(rows),
-                               self._lever if point == "front_bumper" else 0.0, gate_mahalanobis)
+                               self._lever if point == "front_bumper" else 0.0, gate_mahalanobis,
+                               curvature_per_m=heading_curvature_per_m if heading_rad is not None else 0.0)
         return self._measure(meas)
 
     def update_lane_keeping(
@@ -215,6 +230,9 @@ class PoseMixin:
         ex, ey = m.x_m - px, m.y_m - py
         full_nu = [ux * ex + uy * ey, -uy * ex + ux * ey, wrap_angle_rad(m.heading_rad - self._h)]
         full_h = cv.fix_jacobian(self._h, m.direction_rad, lever)
+        if m.curvature_per_m:  # heading_meas(x) - h: d/d(position) = curvature along the direction
+            full_h[2, cv.IX] -= m.curvature_per_m * ux
+            full_h[2, cv.IY] -= m.curvature_per_m * uy
         p = self._p
         wl = self._wl
         if m.lane:

@@ -132,3 +132,57 @@ def test_lane_measurements_survive_the_replay_of_a_late_loop_fix() -> None:
         assert st is not None
         finals.append((st.x_m, st.y_m, st.heading_rad, rk._wl, *st.cov_xy_h))
     assert finals[1] == pytest.approx(finals[0], abs=1e-9)
+
+
+def test_a_heading_measurement_on_a_curve_counts_the_along_uncertainty() -> None:
+    """"Parallel to the lane" on a curve (curvature 0.02 1/m): the lane heading is taken where the reckoned pose
+    is, 2 m ahead of the truth, so it reads 0.04 rad more than the true heading. With the along position uncertain
+    (3 m) the curvature Jacobian puts most of that innovation on the position along the curve and little on the
+    heading; taken as a plain heading it would turn the (correct) heading by nearly the full 0.04 rad."""
+    kappa, ahead_m = 0.02, 2.0
+
+    def measured(curvature: float) -> tuple[float, float, float]:
+        rk = Reckoner(GEOM)
+        rk.step(sample(0))
+        rk.set_pose(0.0, 0.0, 0.0, sigma_along_m=3.0, sigma_across_m=0.1, sigma_heading_rad=0.03)
+        st = rk.state()
+        assert st is not None
+        bx, by = st.front_bumper_xy(GEOM)
+        res = rk.update_pose(0, bx, by, 0.0, heading_rad=kappa * ahead_m, sigma_heading_rad=0.01,
+                             heading_curvature_per_m=curvature)
+        assert res.applied
+        new = rk.state()
+        assert new is not None
+        return new.heading_rad, new.x_m, res.mahalanobis
+
+    h_plain, x_plain, maha_plain = measured(0.0)
+    h_curve, x_curve, maha_curve = measured(kappa)
+    assert h_plain > 0.8 * kappa * ahead_m  # all of it on the heading
+    assert abs(h_curve) < 0.3 * abs(h_plain)
+    assert x_curve < -1.0 and abs(x_plain) < 1e-6  # moved back along the curve (towards the truth)
+    assert maha_curve < 0.5 * maha_plain  # and no longer a 3.9-sigma surprise
+
+
+def test_a_replayed_heading_measurement_keeps_its_curvature() -> None:
+    """A late loop fix rewinds past a curved-road heading measurement: the replay applies it again with its
+    curvature Jacobian (the heading after the replay is not that of a plain heading measurement)."""
+    headings = []
+    for curvature in (0.0, 0.02):
+        rk = Reckoner(GEOM)
+        rk.step(sample(0))
+        rk.set_pose(0.0, 0.0, 0.0, sigma_along_m=3.0, sigma_across_m=0.1, sigma_heading_rad=0.03)
+        t = drive(rk, 0, 3.0)
+        st = rk.state()
+        assert st is not None
+        bx, by = st.front_bumper_xy(GEOM)
+        assert rk.update_pose(t, bx, by, 0.0, heading_rad=0.04, sigma_heading_rad=0.01,
+                              heading_curvature_per_m=curvature).applied
+        t_fix = t - 1_000_000_000
+        d = SPEED * t_fix * 1e-9 + LEVER
+        assert rk.apply_fix(LoopFix(t_fix, d, 0.0, 0.0, sigma_along_m=2.0, sigma_across_m=1.0)).applied
+        drive(rk, t, 0.2)
+        st = rk.state()
+        assert st is not None
+        headings.append(st.heading_rad)
+    plain, curved = headings
+    assert plain > 0.02 and abs(curved) < 0.5 * plain, headings
