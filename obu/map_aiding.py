@@ -8,7 +8,10 @@ that lane and parallel to it: the road database is a measurement. :class:`MapAid
 * lateral: the front bumper centre lies on the matched lane's centre line, ``N(0, sigma_lat^2)``;
 * heading: the body is parallel to the lane, ``N(lane heading, sigma_heading^2)``; the lane heading is taken at
   the middle of the body (``lever / 2`` behind the bumper: on a curve the body is a chord, not the tangent at the
-  bumper).
+  bumper). On a curve that heading is the lane's where the *reckoned* pose is, so an along-track error is a heading
+  error of the measurement: the measurement carries the path's curvature (``heading_curvature_per_m`` of
+  :meth:`obu.reckoning.ekf.Reckoner.update_pose`), and the filter shares the innovation between the heading and the
+  position along the curve.
 
 Through the filter's correlations these also observe the steering offset, the understeer gradient and the gyro
 bias between loops (a heading that keeps drifting against the lane is a parameter error).
@@ -72,7 +75,12 @@ error: the reference is re-based and the next update **re-estimates the heading*
 rejection of that means the filter was overconfident: its heading covariance is widened to cover the innovation,
 its position covariance by half that heading error times the distance since the last confirmation (a drift grown
 from zero), and it is applied; through the filter's correlations it also corrects the position across. The lane is
-then resolved (or not) as above. Beyond ``max_manoeuvre_s`` a manoeuvre is drift, and ends the same way.
+then resolved (or not) as above. Beyond ``max_manoeuvre_s`` a manoeuvre is drift, and ends the same way, once the
+yaw rate against the road is quiet (lane changes back to back make one long episode, and re-basing in the middle
+of one would take a turning car's heading for lane keeping); beyond twice that, whatever the yaw rate. Known limit:
+on a first trip a slow S-curve (two 5 s changes back to back at 12 m/s) can end the episode at the top of the
+second change, where the yaw rate passes through zero slowly enough to look quiet
+(``tests/obu/test_map_aiding_lane_change.py``, a strict xfail).
 
 Back on a section after an intersection the episode that starts (still turning out of the box) needs no
 ``min_lane_change_s``; while it lasts, a lane the map resolves by itself (e.g. the only one) gets one lateral
@@ -284,8 +292,15 @@ class MapAider:
         if triggered:  # suspended until settle_s after the last check that saw a manoeuvre
             self._calm_ns = t + self._settle_ns
         calm = not triggered and t >= self._calm_ns
-        drift = t - self._episode_ns > self._max_manoeuvre_ns
         bias_drift_rad, bias_rate_rps = self._bias_bounds(reckoner, st)
+        # beyond max_manoeuvre_s a heading still off the lane is drift, not a manoeuvre -- once the car has stopped
+        # turning against the road (two lane changes back to back make one long episode: re-based in the middle of
+        # the second, the heading would be set parallel while the car still turns, a wrong heading taken for lane
+        # keeping); beyond twice that, whatever the yaw rate
+        long_ns = t - self._episode_ns
+        drift = long_ns > self._max_manoeuvre_ns and (
+            long_ns > 2 * self._max_manoeuvre_ns
+            or (t - self._hard_ns >= self._settle_ns and self._quiet(t, bias_rate_rps)))
         if (not drift and self._ref_heading_sigma_rad <= cfg.trusted_heading_sigma_rad
                 and bias_drift_rad <= cfg.manoeuvre_heading_rad):
             if not calm:  # trusted reference: the episode is over once calm

@@ -3,14 +3,22 @@ change just after the first fix with a steering offset not yet learned (closed l
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
+from obu.association import AcquireMode, AssociationConfig
 from obu.map_aiding import MapAidConfig, lane_keeping_posterior
 from obu.matching import MatchResult
+from obu.profile import builtin_profile_path, load_profile
+from obu.sample import MotionSample
+from obu.tracker import Tracker, TrackerConfig
+from protocol.detector import LoopActuation
 from road_db import default_db_path
 from road_db.formats.json import load_road_db
 from road_db.index import RoadIndex
+from rsu.calibration import build_calibration
 from sim.closed_loop import VehicleRun, run_closed_loop
 from sim.driver import LaneChangeSpec
 from sim.ecu import REALISTIC
@@ -81,3 +89,83 @@ def test_a_lane_change_the_reckoner_cannot_follow_is_uncertain_then_recovered(
     assert settled.sum() > 20
     assert float(np.nanmean(run.lane_correct[settled])) > 0.95
     assert run.counters["aid_lane_changes"] >= 1 and run.counters["aid_heading_only"] >= 1
+
+
+def _weave(directions: tuple[int, ...], duration_s: float) -> tuple[list[tuple[float, float, float | None,
+                                                                           str | None]], dict[str, int]]:
+    """East along Main Rd at 12 m/s, first fix at the e_link loop row (first trip: nothing learned), then lane
+    changes of ``duration_s`` each (``directions``: +1 left), one straight after the other from x = 40 m: one
+    S-curve into the next, the yaw rate never quiet in between, so all are one manoeuvre episode. The CAN samples
+    are exact for the reckoner's own model (steering from the path's yaw rate with the profile's understeer): what
+    is tested is the aider's handling of the episode, not the reckoning. Returns (t_s, true bumper y, reported y,
+    reported lane) per report, and the tracker's counters."""
+    profile = load_profile(builtin_profile_path("cvis_sim_car"))
+    g = profile.geometry
+    speed, t0_ns, x0 = 12.0, 1_700_000_000_000_000_000, -100.0
+    lever = g.wheelbase_m + g.front_overhang_m
+    k_us = g.understeer_gradient_s2pm or 0.0
+    t_lc = (40.0 - x0) / speed
+
+    def rear_y(t_s: float) -> float:  # the rear axle's lateral path: cosine lane changes of 3.5 m
+        y = -5.25
+        for k, sign in enumerate(directions):
+            u = min(max((t_s - t_lc - k * duration_s) / duration_s, 0.0), 1.0)
+            y += sign * 1.75 * (1.0 - math.cos(math.pi * u))
+        return y
+
+    def heading(t_s: float) -> float:
+        return math.atan((rear_y(t_s + 0.01) - rear_y(t_s - 0.01)) / (0.02 * speed))
+
+    tr = Tracker(INDEX, profile, config=TrackerConfig(association=AssociationConfig(acquire=AcquireMode.FIRST)))
+    loop = INDEX.loop("lp_e_link_1")
+    on_ns = t0_ns + round(((25.0 - x0) / speed + 0.005) * 1e9)
+    act = LoopActuation(sender_id="det", seq=0, sent_at_ns=on_ns, rsu_id=loop.rsu_id, loop_id=loop.id,
+                        on_time_ns=on_ns)
+    msg = build_calibration(INDEX, act, sender_id=loop.rsu_id, seq=0, sent_at_ns=on_ns + 5_000_000)
+    out: list[tuple[float, float, float | None, str | None]] = []
+    sent = False
+    for k in range(round((t_lc + len(directions) * duration_s + 8.0) * 50)):
+        t_ns, t_s = t0_ns + k * 20_000_000, k * 0.02
+        r_rps = (heading(t_s + 0.01) - heading(t_s - 0.01)) / 0.02
+        delta = math.atan(r_rps * (g.wheelbase_m + k_us * speed**2) / speed)
+        gamma = delta * g.steering_ratio(delta * 15.5)
+        if not sent and t_ns >= msg.sent_at_ns:
+            tr.on_calibration(msg, t_ns)
+            sent = True
+        tr.on_sample(MotionSample(t_ns=t_ns, wheel_speed_fl_mps=speed, wheel_speed_fr_mps=speed,
+                                  wheel_speed_rl_mps=speed, wheel_speed_rr_mps=speed, steering_wheel_angle_rad=gamma))
+        if k % 5 == 0:
+            rep = tr.report(t_ns)
+            out.append((t_s, rear_y(t_s) + lever * math.sin(heading(t_s)), rep.y_m, rep.lane_id))
+    return out, dict(tr.counters)
+
+
+def _settled(out: list[tuple[float, float, float | None, str | None]], after_s: float
+             ) -> list[tuple[float, float, str | None]]:
+    return [(y_true, y, lane) for t, y_true, y, lane in out if t > after_s and y is not None]
+
+
+def test_a_weave_longer_than_max_manoeuvre_s_is_not_taken_for_drift() -> None:
+    """v0001 of the 200-car ring run: lane changes back to back, one episode longer than max_manoeuvre_s (8 s). The
+    drift timeout fired in the middle of a change: the heading, re-estimated parallel to the lane while the car
+    still turned against it, was then wrong, every later check saw a "manoeuvre", and the car missed its next four
+    crossings. The drift timeout now waits for the yaw rate to be quiet. Here: left, right, left, right, 3.5 s
+    each (14 s), back in lane 1."""
+    out, counters = _weave((1, -1, 1, -1), 3.5)
+    settled = _settled(out, 140.0 / 12.0 + 14.0 + 3.0)
+    assert len(settled) > 30
+    assert all(lane == "e_link_1" for _, _, lane in settled)
+    assert max(abs(y - y_true) for y_true, y, _ in settled) < 0.5
+    assert counters["aid_drift_resumes"] == 0
+
+
+@pytest.mark.xfail(strict=True, reason="known limit: the untrusted-reference episode ends at the heading peak of a "
+                   "slow S-curve (yaw rate quiet for a moment, heading 'back' within the unlearned bias' bound)")
+def test_two_slow_lane_changes_back_to_back_after_the_first_fix() -> None:
+    """Left then straight back right, 5 s each at 12 m/s (yaw rate peaks 0.058 rad/s): at the top of the change back
+    the yaw rate passes through zero slowly enough to look quiet over steady_s, and on a first trip the unlearned
+    steering offset's bound (2 sigma: 0.15 rad after 100 m) cannot tell a 0.09 rad heading from lane keeping. The
+    episode ends there, the heading is re-estimated parallel to the lane, and the car is lost across."""
+    out, _ = _weave((1, -1), 5.0)
+    settled = _settled(out, 140.0 / 12.0 + 10.0 + 3.0)
+    assert all(lane == "e_link_1" for _, _, lane in settled)
