@@ -1,10 +1,11 @@
 """A python-can bus whose traffic is a recorded CAN log: the vehicle's ECUs, replayed, as a bus interface.
 
 :class:`ReplayBus` is a :class:`can.BusABC`: the OBU opens it, sets its ID filters and reads it with ``recv`` (its
-own polling or a :class:`can.Notifier`), exactly as it reads a vehicle's socketcan bus. Its receive side is the log
-(:func:`obu.can_feed.iter_log_frames`: candump ``.log`` exactly to the nanosecond, any other format through
-``can.LogReader``); a frame recorded at ``t`` (log time, ns) is received with the timestamp ``t + offset_ns`` (the
-common clock) once the injected clock (``clock_ns``, UTC ns) has reached it (``realtime``), or at once (fast).
+own polling or a :class:`can.Notifier`), exactly as it reads a vehicle's socketcan bus. Its receive side is the log,
+read whole by :meth:`start` into compact arrays (:mod:`obu.can.frame_table`: candump ``.log`` exactly to the
+nanosecond, any other format through ``can.LogReader``), so that no text is parsed while the run's clock runs; a
+frame recorded at ``t`` (log time, ns) is received with the timestamp ``t + offset_ns`` (the common clock) once the
+injected clock (``clock_ns``, UTC ns) has reached it (``realtime``), or at once (fast).
 
 It replaces the two-hop replay of :mod:`obu.can_feed` (a feeder sends each frame onto a python-can ``virtual``
 channel, which copies it into a queue, and the OBU receives it from there) where that hop is only cost: a load-test
@@ -13,15 +14,16 @@ Nothing is sent through it: :meth:`send` raises ``can.CanOperationError`` (a rep
 
 Filters: exact-ID filters (``can_mask`` covering the whole ID, what :func:`obu.can.source.can_filters_for`
 gives) are applied before a frame is built, like a socketcan kernel filter (a candump line whose ID is not wanted is
-skipped on its ID alone); any other filter is applied in software as each frame comes due (either way a filtered
-frame is counted ``feed_frames_filtered`` and never ends a ``recv`` early).
+skipped on its ID alone, counted when the log is read); any other filter is applied in software as each frame comes
+due (either way a filtered frame is counted ``feed_frames_filtered`` and never ends a ``recv`` early).
 
 Feed interface (:class:`obu.can_feed.LogFeed`): :meth:`start` (nothing is received before), :meth:`stop`,
 :attr:`done` (the whole log delivered, stopped, or failed), :attr:`error` and the counters of
 :class:`obu.can_feed.CanLogFeed` -- ``feed_frames_sent`` (received), ``feed_send_errors`` (always 0),
 ``feed_late_frames`` (received more than ``late_after_ns`` after their time: a reader falling behind),
-``feed_late_max_us`` -- plus ``feed_frames_filtered`` (skipped by the ID filter). A log that cannot be read ends
-the feed (``error``, logged) and the bus then stays silent: it never raises into the reader.
+``feed_late_max_us`` -- plus ``feed_frames_filtered`` (skipped by the ID filter). A log that cannot be read to its
+end is replayed up to the bad line, which then ends the feed (``error``, logged), and the bus stays silent: it never
+raises into the reader.
 
 Registered with python-can as the interface ``cvis_replay`` (``can.Bus(interface="cvis_replay", channel=LOG)``).
 """
@@ -31,13 +33,14 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import can
 
-from obu.can_feed import FeedError, iter_log_frames
+from obu.can.frame_table import FrameTable, load_frame_table
+from obu.can_feed import FeedError, _Frame
 
 __all__ = ["ReplayBus"]
 
@@ -85,8 +88,8 @@ class ReplayBus(can.BusABC):
             ("feed_frames_sent", "feed_send_errors", "feed_late_frames", "feed_late_max_us", "feed_frames_filtered"),
             0)
         self._wanted: frozenset[int] | None = None
-        self._frames: Iterator[tuple[int, can.Message]] | None = None
-        self._next: tuple[int, can.Message] | None = None
+        self._table: FrameTable | None = None
+        self._i = 0  # the next frame of the table
         self._started = False
         self._done = False
         self._stop = threading.Event()
@@ -115,19 +118,22 @@ class ReplayBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
-            nxt = self._peek()
-            if nxt is not None:
-                t_ns, msg = nxt
+            table = self._table
+            wait_s = None
+            if table is not None:
+                i = self._i
+                t_ns = table.t_ns[i] + self.offset_ns
                 now = self._clock_ns() if self.realtime else None
                 if now is None or t_ns <= now:
-                    self._next = None
+                    self._i = i + 1
+                    msg = self._build(table, i, t_ns)
+                    if self._i == len(table):
+                        self._end(table)
                     if self._filters is not None and not self._matches_filters(msg):
                         self.counters["feed_frames_filtered"] += 1
                         continue
                     return self._take(t_ns, msg, now), True
                 wait_s = (t_ns - now) * 1e-9
-            else:
-                wait_s = None
             if deadline is not None:
                 left = deadline - time.monotonic()
                 if left <= 0.0:
@@ -137,12 +143,26 @@ class ReplayBus(can.BusABC):
                 raise _Finished
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        """python-can's ``recv``, except that a finished replay returns None at once (``BusABC.recv`` would keep
-        asking until the timeout is over)."""
+        """python-can's ``recv``: the next frame due within ``timeout`` (None: wait for one), filtered; a finished
+        replay returns None at once. (``BusABC.recv``'s loop is not needed: :meth:`_recv_internal` waits and
+        filters itself, and going through it cost a microsecond a frame.)"""
+        table = self._table
+        if table is not None and self._filters is None:  # the fast path: a frame is due, no software filter
+            i = self._i
+            t_ns = table.t_ns[i] + self.offset_ns
+            now = self._clock_ns() if self.realtime else None
+            if now is None or t_ns <= now:
+                self._i = i + 1
+                msg = self._build(table, i, t_ns)
+                if self._i == len(table):
+                    self._end(table)
+                return self._take(t_ns, msg, now)
+            if timeout == 0.0:
+                return None
         if self._done:
             return None
         try:
-            return super().recv(timeout)
+            return self._recv_internal(timeout)[0]
         except _Finished:
             return None
 
@@ -165,36 +185,44 @@ class ReplayBus(can.BusABC):
             raise RuntimeError("ReplayBus.start called twice")
         self._started = True
         try:
-            self._frames = iter_log_frames(self.path, wanted_ids=self._wanted, skipped=self.counters)
+            table = load_frame_table(self.path, self._wanted)
         except Exception as exc:
-            self._fail(exc)
+            self._fail(f"{type(exc).__name__}: {exc}")
+            return
+        self.counters["feed_frames_filtered"] += table.filtered
+        if len(table):
+            self._table = table
+        else:
+            self._end(table)
 
     def stop(self, timeout_s: float = 1.0) -> None:
         """Stop delivering (idempotent); a reader waiting in ``recv`` returns at once."""
         if not self._done:
             self._done = True
-            self._frames = None
-            self._next = None
+            self._table = None
             logger.info("CAN replay of %s done: %s", self.path, self.counters)
         self._stop.set()
 
     # -- internals -------------------------------------------------------------------------------------------------
-    def _peek(self) -> tuple[int, can.Message] | None:
-        if self._next is not None:
-            return self._next
-        frames = self._frames
-        if frames is None:
-            return None
-        try:
-            for log_t_ns, msg in frames:
-                if not msg.is_error_frame:
-                    self._next = (log_t_ns + self.offset_ns, msg)
-                    return self._next
-        except Exception as exc:  # a broken log ends the replay, never the reader
-            self._fail(exc)
-            return None
-        self.stop()
-        return None
+    def _build(self, table: FrameTable, i: int, t_ns: int) -> can.Message:
+        special = table.special.get(i) if table.special else None
+        if special is not None:
+            special.timestamp = t_ns / 1e9
+            special.channel = self._channel
+            return special
+        fl = table.flags[i]
+        payload = table.data[i]
+        # positional (timestamp, arbitration_id, is_extended_id, is_remote_frame, is_error_frame, channel, dlc, data,
+        # is_fd, is_rx): half the cost of the keyword call
+        return _Frame(t_ns / 1e9, table.ids[i], bool(fl & 1), False, False, self._channel, len(payload),
+                      bytearray(payload), False, bool(fl & 2))
+
+    def _end(self, table: FrameTable) -> None:
+        """The table's last frame was taken: a broken log fails here (as far as it could be read), else done."""
+        if table.error is not None:
+            self._fail(table.error)
+        else:
+            self.stop()
 
     def _take(self, t_ns: int, msg: can.Message, now_ns: int | None) -> can.Message:
         c = self.counters
@@ -203,11 +231,9 @@ class ReplayBus(can.BusABC):
             if (now_ns - t_ns) // 1000 > c["feed_late_max_us"]:
                 c["feed_late_max_us"] = (now_ns - t_ns) // 1000
         c["feed_frames_sent"] += 1
-        msg.timestamp = t_ns / 1e9
-        msg.channel = self._channel
         return msg
 
-    def _fail(self, exc: Exception) -> None:
-        self.error = f"{type(exc).__name__}: {exc}"
+    def _fail(self, error: str) -> None:
+        self.error = error
         logger.error("CAN replay of %s stopped: %s", self.path, self.error)
         self.stop()

@@ -1,0 +1,143 @@
+"""A CAN log read once into compact arrays: what :class:`obu.can.replay_bus.ReplayBus` delivers from.
+
+A replayed log is harness, not vehicle: on a car python-can hands the OBU binary frames from the kernel, and
+parsing candump text while the run's clock is running costs the replaying host ~2 us a frame (a load-test worker
+hosting 50 OBUs parses 9,000 lines a second). :func:`load_frame_table` therefore reads the whole log before the
+replay starts, keeping only the frames the ID filter wants, into parallel arrays: receive times (``array('q')``,
+log time ns), IDs (``array('L')``), a flags byte (extended ID, received) and the payloads (``bytes``, equal payloads
+shared). Anything that is not a classic received data frame (remote, CAN FD, transmitted) is kept as its
+:class:`can.Message` beside the arrays. Error frames are dropped (the replay never delivers them). About 60 bytes
+a frame: a minute of a 175-frame/s car is 0.6 MB.
+
+A log that cannot be read to its end keeps the frames before the bad line: ``error`` names the line and the
+replay ends there (:class:`obu.can.replay_bus.ReplayBus` reports it when it gets that far).
+
+Pure data, no clock; reads the file it is given.
+"""
+
+from __future__ import annotations
+
+from array import array
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+
+from obu.can_feed import _CAN_ERR_FLAG, _SKIP, _candump_line, iter_log_frames
+
+__all__ = ["FrameTable", "load_frame_table"]
+
+_EXT = 1
+_RX = 2
+
+
+@dataclass(slots=True)
+class FrameTable:
+    """The wanted frames of one log, in file order (module docstring). ``special`` maps an index to the frame kept
+    whole (not a classic received data frame); ``filtered`` counts the frames the ID filter skipped; ``error`` is
+    why the log ends early (None: read to its end)."""
+
+    t_ns: array[int] = field(default_factory=lambda: array("q"))
+    ids: array[int] = field(default_factory=lambda: array("L"))
+    flags: array[int] = field(default_factory=lambda: array("B"))
+    data: list[bytes] = field(default_factory=list)
+    special: dict[int, can.Message] = field(default_factory=dict)
+    filtered: int = 0
+    error: str | None = None
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    def append_message(self, t_ns: int, msg: can.Message) -> None:
+        """Keep one frame given as a message (plain received data frames go into the arrays)."""
+        k = len(self.t_ns)
+        self.t_ns.append(t_ns)
+        self.ids.append(msg.arbitration_id)
+        self.flags.append((_EXT if msg.is_extended_id else 0) | (_RX if msg.is_rx else 0))
+        self.data.append(bytes(msg.data))
+        if msg.is_remote_frame or msg.is_fd or not msg.is_rx or msg.dlc != len(msg.data):
+            self.special[k] = msg
+
+
+def load_frame_table(path: str | Path, wanted_ids: frozenset[int] | None = None) -> FrameTable:
+    """Read ``path`` (candump ``.log`` on a fast path, any other format ``can.LogReader`` reads) into a
+    :class:`FrameTable`, keeping the data frames whose ID is in ``wanted_ids`` (all when None). Never raises for
+    the log's contents (``error`` says where it stopped); a missing file is an ``OSError``."""
+    path = Path(path)
+    table = FrameTable()
+    if path.suffix.lower() == ".log":
+        _load_candump(path, wanted_ids, table)
+        return table
+    skipped = {"feed_frames_filtered": 0}
+    try:
+        for t_ns, msg in iter_log_frames(path, wanted_ids=wanted_ids, skipped=skipped):
+            if not msg.is_error_frame:
+                table.append_message(t_ns, msg)
+    except Exception as exc:  # python-can's readers raise many kinds of errors for a bad file
+        table.error = f"{type(exc).__name__}: {path}: {exc}"
+    table.filtered = skipped["feed_frames_filtered"]
+    return table
+
+
+def _load_candump(path: Path, wanted: frozenset[int] | None, table: FrameTable) -> None:
+    """The candump fast path: ``(sec.frac) channel ID#DATA [R|T]`` lines parsed inline (as
+    :func:`obu.can_feed._candump_line` does, without building a message); any other line through it."""
+    t_arr, id_arr, fl_arr, data = table.t_ns, table.ids, table.flags, table.data
+    payloads: dict[str, bytes] = {}
+    filtered = 0
+    with path.open(encoding="utf-8") as f:
+        for n, line in enumerate(f, 1):
+            parts = line.split()
+            if not parts:
+                continue
+            stamp = parts[0]
+            if len(parts) in (3, 4) and stamp[:1] == "(" and stamp[-1:] == ")":
+                can_id, _, hexdata = parts[2].partition("#")
+                sec, _, frac = stamp[1:-1].partition(".")
+                if (sec.isdigit() and (not frac or frac.isdigit()) and hexdata[:1] not in ("#", "r", "R")
+                        and len(can_id) <= 8):
+                    try:
+                        ident = int(can_id, 16)
+                    except ValueError as exc:
+                        table.error = f"{path}:{n}: not a candump frame: {line.strip()[:80]!r} ({exc})"
+                        break
+                    if not ident & _CAN_ERR_FLAG:
+                        if wanted is not None and ident not in wanted:
+                            filtered += 1
+                            continue
+                        payload = payloads.get(hexdata)
+                        if payload is None:
+                            try:
+                                payload = payloads[hexdata] = bytes.fromhex(hexdata)
+                            except ValueError as exc:
+                                table.error = f"{path}:{n}: not a candump frame: {line.strip()[:80]!r} ({exc})"
+                                break
+                        rx = len(parts) == 3 or parts[3].lower() == "r"
+                        t_arr.append(int(sec) * 1_000_000_000 + int(frac.ljust(9, "0")[:9] or "0"))
+                        id_arr.append(ident)
+                        fl_arr.append((_EXT if len(can_id) > 3 else 0) | (_RX if rx else 0))
+                        data.append(payload)
+                        if not rx:
+                            table.special[len(t_arr) - 1] = _message(table, len(t_arr) - 1)
+                        continue
+            try:  # remote, error and FD frames, odd timestamps, or a bad line
+                frame = _candump_line(line, wanted)
+            except (ValueError, IndexError) as exc:
+                table.error = f"{path}:{n}: not a candump frame: {line.strip()[:80]!r} ({exc})"
+                break
+            if frame is None:
+                continue
+            t_ns, msg = frame
+            if frame is _SKIP or msg is None:
+                filtered += 1
+                continue
+            if not msg.is_error_frame:
+                table.append_message(t_ns, msg)
+    table.filtered = filtered
+
+
+def _message(table: FrameTable, k: int) -> can.Message:
+    fl = table.flags[k]
+    payload = table.data[k]
+    return can.Message(timestamp=0.0, arbitration_id=table.ids[k], is_extended_id=bool(fl & _EXT),
+                       data=bytearray(payload), dlc=len(payload), is_rx=bool(fl & _RX))
