@@ -129,7 +129,10 @@ class RsuSettings(TomlLayeredSettings):
     latency_model: Literal["none"] = Field(
         default="none", description="processing latency model: none (sent_at is the real publication time)"
     )
-    tick_ms: float = Field(default=10.0, gt=0.0, le=1000.0, description="main loop period when idle")
+    tick_ms: float = Field(
+        default=100.0, gt=0.0, le=1000.0,
+        description="main loop period when idle: link checks, held calibrations, status queries (live data and a "
+        "replay's due times wake the loop at once)")
     queue_size: int = Field(default=100_000, ge=16, le=10_000_000, description="zenoh feed queue before overflow")
 
 
