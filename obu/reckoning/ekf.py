@@ -112,6 +112,7 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
         }  # fmt: skip
         # state
         self._t_ns = -1
+        self._state_cache: tuple[tuple[float, ...], ReckonedState] | None = None
         self._x, self._y, self._h = start_pose
         self._s, self._b, self._k, self._bg = (
             prm.speed_scale,
@@ -450,10 +451,19 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
         return self._t_ns
 
     def state(self) -> ReckonedState | None:
-        """Current state (None before the first sample or fix). Does not change the filter."""
+        """Current state (None before the first sample or fix). Does not change the filter.
+
+        The same (immutable) object while the filter has not changed: asked for by the map aiding, the association
+        and the report at one sample, it is computed once (its covariance propagates the pending block). The key is
+        the time, the block's length and the mean; every change of the covariance alone goes through a checkpoint or
+        a restore, which drop it."""
         if self._t_ns < 0:
             return None
-        return ReckonedState(
+        key = (self._t_ns, self._n, self._x, self._y, self._h, self._dist, self._speed, self._yaw_rate)
+        cached = self._state_cache
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        st = ReckonedState(
             t_ns=self._t_ns,
             x_m=self._x,
             y_m=self._y,
@@ -463,6 +473,8 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
             distance_m=self._dist,
             cov_xy_h=self._pose_cov(),
         )
+        self._state_cache = (key, st)
+        return st
 
     def learned(self) -> LearnedParams:
         """Current estimate of the calibration parameters with their 1-sigma uncertainties."""

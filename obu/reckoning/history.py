@@ -40,6 +40,7 @@ class HistoryMixin:
 
     _t_ns: int
     _p: np.ndarray
+    _state_cache: tuple[tuple[float, ...], ReckonedState] | None
     _pv: float
     _pd: float
     _pg: float
@@ -69,8 +70,10 @@ class HistoryMixin:
         for f, val in zip(SNAP_FIELDS, snap[0], strict=True):
             setattr(self, f, val)
         self._p = snap[1].copy()
+        self._state_cache = None
 
     def _checkpoint(self) -> None:
+        self._state_cache = None  # the covariance may have changed in place (see Reckoner.state)
         ck = self._ckpts
         if ck and ck[-1][0][I_T_NS] == self._t_ns:
             ck.pop()

@@ -186,3 +186,27 @@ def test_a_replayed_heading_measurement_keeps_its_curvature() -> None:
         headings.append(st.heading_rad)
     plain, curved = headings
     assert plain > 0.02 and abs(curved) < 0.5 * plain, headings
+
+
+def test_the_state_is_computed_once_per_change_of_the_filter() -> None:
+    """state() hands out one object while nothing changed, and a new one after a sample, a covariance-only change
+    (added pose noise: same mean, same time), a pose measurement and a rewinding loop fix."""
+    rk, t = started()
+    first = rk.state()
+    assert first is not None and rk.state() is first
+    rk.add_pose_noise(sigma_xy_m=0.5)
+    widened = rk.state()
+    assert widened is not None and widened is not first and widened.cov_xy_h[0] > first.cov_xy_h[0] + 0.2
+    assert (widened.t_ns, widened.x_m) == (first.t_ns, first.x_m)
+    bx, _ = widened.front_bumper_xy(GEOM)
+    assert rk.update_pose(t, bx, 0.3, 0.0, sigma_across_m=0.1).applied
+    moved = rk.state()
+    assert moved is not None and moved is not widened and moved.y_m > widened.y_m + 0.1
+    t = drive(rk, t, 0.1)
+    stepped = rk.state()
+    assert stepped is not None and stepped.t_ns == t and rk.state() is stepped
+    assert rk.apply_fix(LoopFix(t - 500_000_000, SPEED * (t - 500_000_000) * 1e-9 + LEVER, 0.0, 0.0,
+                                sigma_along_m=0.05, sigma_across_m=0.05)).applied
+    fixed = rk.state()
+    assert fixed is not None and fixed is not stepped and fixed.t_ns == t
+    assert fixed.cov_xy_h[0] < stepped.cov_xy_h[0]
