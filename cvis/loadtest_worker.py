@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from multiprocessing.context import SpawnContext, SpawnProcess
 from pathlib import Path
 
+from cvis.heap import freeze_startup_heap
 from cvis.system import DaemonProcess, ExitInfo, SystemRunError
 
 __all__ = ["ObuSpec", "WorkerProcess", "WorkerSpec", "worker_main"]
@@ -111,6 +112,7 @@ def worker_main(spec: WorkerSpec) -> None:
             for d in daemons:
                 d.start()
                 started.append(d)
+            freeze_startup_heap()  # the OBUs' start-up objects out of the full collections (cvis.heap)
             feeds = [(d, d.feed if isinstance(d.feed, HubFeed) else None) for d in daemons]
             _say(spec.log_path, f"worker {spec.name} running: {len(daemons)} OBUs ({os.getpid()})")
             profiler = None

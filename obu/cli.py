@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from cvis.errors import CliError
+from cvis.heap import freeze_startup_heap
 from obu.association import AcquireMode
 from obu.tracker import Method
 
@@ -184,6 +185,7 @@ def run(
     previous = {s: signal.signal(s, _handler) for s in (signal.SIGINT, signal.SIGTERM)}
 
     def ready(daemon: ObuDaemon) -> None:
+        freeze_startup_heap()  # this process's start-up objects out of the full collections (cvis.heap)
         source = f"replay of {settings.can.log_file}" if settings.can.is_replay else f"bus {settings.can.interface}"
         typer.echo(f"obu {settings.vehicle_id} running ({daemon.session.zid()}): profile {vehicle.name}, "
                    f"{source} on channel {settings.can_channel}, {settings.report_rate_hz:g} Hz reports", err=True)

@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from cvis.errors import CliError
+from cvis.heap import freeze_startup_heap
 
 app = typer.Typer(no_args_is_help=True, help="The roadside unit: loop actuations in, calibration messages out.")
 
@@ -137,6 +138,7 @@ def run(
     previous = {s: signal.signal(s, _handler) for s in (signal.SIGINT, signal.SIGTERM)}
 
     def ready(zid: str) -> None:
+        freeze_startup_heap()  # this process's start-up objects out of the full collections (cvis.heap)
         typer.echo(f"rsu {settings.rsu_id} running ({zid}): {len(daemon.loops)} loops, source "
                    f"{settings.source.kind}", err=True)
 
