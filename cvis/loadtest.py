@@ -32,7 +32,7 @@ from typing import Any
 
 import psutil
 
-from cvis.loadtest_report import ProcessStats, build_report
+from cvis.loadtest_report import ProcessStats, build_report, late_after_ms
 from cvis.loadtest_worker import ObuSpec, WorkerProcess, WorkerSpec
 from cvis.scoring import PositionError, RunScore
 from cvis.system import DaemonProcess, ExitInfo, System, SystemConfig, SystemRunError, load_actuations
@@ -80,7 +80,8 @@ class LoadSystem(System):
                                     hint.section_id if hint else None, hint.lane_id if hint else None))
             spec = WorkerSpec(name, self.endpoint, str(self.road_db), self.epoch_ns, self.config.report_rate_hz,
                               tuple(obus), str(self.log_dir / f"{name}.log"), self.max_runtime_s, self.config.verbose,
-                              tick_s=self.worker_tick_s, stats_path=str(self.stats_path(name)), can_bus=self.can_bus,
+                              tick_s=self.worker_tick_s, late_after_s=late_after_ms(self.worker_tick_s) / 1e3,
+                              stats_path=str(self.stats_path(name)), can_bus=self.can_bus,
                               profile_path=str(self.profile_dir / f"{name}.prof") if self.profile_dir else None)
             out[name] = WorkerProcess(spec, self._ctx)
         return out

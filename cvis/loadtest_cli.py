@@ -39,7 +39,8 @@ HOLDS_REAL_TIME = (
     f"A run holds real time when its real-time factor (simulated s per wall s) is >= "
     f"{_C['real_time_factor_min']:g}, the position report lag (CAN time to the collector) p99 is <= "
     f"{_C['report_lag_p99_max_ms']:g} ms, at most {_C['late_frames_max_pct']:g} % of the CAN frames are sent more than "
-    f"{_C['late_after_ms']:g} ms late (a worker falling behind) and no OBU queue overflows.")
+    f"{_C['late_after_ms']:g} ms late (one worker turn + 30 ms: a worker falling behind) and no OBU queue "
+    f"overflows.")
 
 app = typer.Typer(add_completion=False, no_args_is_help=False)
 
@@ -141,6 +142,9 @@ def loadtest(
     seed: Annotated[int, typer.Option("--seed", help="scenario seed")] = 0,
     obus_per_worker: Annotated[int | None, typer.Option("--obus-per-worker", help="OBUs hosted by one worker "
                                                         "process, in [1, 500] (default: two workers per core)")] = None,
+    worker_tick_ms: Annotated[float, typer.Option("--worker-tick-ms", help="how often a worker steps its OBUs "
+                                                  "(each reads the CAN frames due), ms, in [5, 200]; a frame "
+                                                  "counts as late beyond one turn + 30 ms")] = 20.0,
     can_bus: Annotated[str, typer.Option("--can-bus", help="each OBU's python-can bus: replay (its CAN log as a bus "
                                          "interface, paced by the clock) or virtual (a feeder thread per worker "
                                          "sends the log onto a virtual channel: what that hop costs)")] = "replay",
@@ -188,6 +192,8 @@ def loadtest(
         raise CliError(f"--report-rate-hz: {report_rate_hz:g} Hz: must be in [0.1, 50] Hz")
     if obus_per_worker is not None and not 1 <= obus_per_worker <= 500:
         raise CliError(f"--obus-per-worker: {obus_per_worker}: must be in [1, 500]")
+    if not 5.0 <= worker_tick_ms <= 200.0:
+        raise CliError(f"--worker-tick-ms: {worker_tick_ms:g} ms: must be in [5, 200] ms")
     if can_bus not in ("replay", "virtual"):
         raise CliError(f"--can-bus: {can_bus!r}: one of replay, virtual")
     if streams not in ("auto", "corridor", "topology"):
@@ -202,7 +208,7 @@ def loadtest(
                          headway_s=headway_s, seed=seed, obus_per_worker=obus_per_worker,
                          report_rate_hz=report_rate_hz, can_rate_hz=rate_hz,
                          lanes=parse_lanes(lanes) if lanes is not None else None, streams=streams, verbose=verbose,
-                         can_bus=can_bus)
+                         can_bus=can_bus, worker_tick_s=worker_tick_ms / 1e3)
     try:
         with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
                       TimeElapsedColumn(), console=console, transient=True) as bar:

@@ -24,7 +24,7 @@ from cvis.scoring import Actuation, LatencyStats, PositionError, RunScore, laten
 from protocol.status import Heartbeat
 
 __all__ = ["DISTANCE_BINS_M", "REAL_TIME_CRITERIA", "REPORT_SECTIONS", "ProcessStats", "build_report", "distance_rows",
-           "error_row", "finite", "real_time_verdict"]
+           "error_row", "finite", "late_after_ms", "real_time_criteria", "real_time_verdict"]
 
 REPORT_SECTIONS = ("config", "calibration", "association", "latency_ms", "accuracy", "by_distance", "loss",
                    "processes", "realtime")
@@ -33,13 +33,26 @@ REPORT_SECTIONS = ("config", "calibration", "association", "latency_ms", "accura
 DISTANCE_BINS_M = (0.0, 25.0, 50.0, 100.0, 150.0, 200.0, 300.0, 500.0, math.inf)
 """Edges of the distance-since-calibration bins, m."""
 
-REAL_TIME_CRITERIA: dict[str, float] = {"real_time_factor_min": 0.98, "report_lag_p99_max_ms": 100.0,
-                                        "late_frames_max_pct": 0.1, "late_after_ms": 50.0, "queue_overflow_max": 0}
+def late_after_ms(worker_tick_s: float) -> float:
+    """When a CAN frame counts as late: one worker turn (``worker_tick_s``, the longest a frame waits on its bus
+    between two reads, as in a car's kernel buffer) plus 30 ms; beyond, the worker has fallen behind. 50 ms at the
+    default 20 ms turns."""
+    return 1e3 * worker_tick_s + 30.0
+
+
+def real_time_criteria(worker_tick_s: float = 0.02) -> dict[str, float]:
+    """The real-time criteria (:data:`REAL_TIME_CRITERIA`) of a run whose workers turn every ``worker_tick_s``."""
+    return {"real_time_factor_min": 0.98, "report_lag_p99_max_ms": 100.0, "late_frames_max_pct": 0.1,
+            "late_after_ms": late_after_ms(worker_tick_s), "queue_overflow_max": 0}
+
+
+REAL_TIME_CRITERIA: dict[str, float] = real_time_criteria()
 """A run **holds real time** when all of: the real-time factor (simulated seconds per wall second, from the report
 times against their receive times) is at least ``real_time_factor_min``; the lag from a position's computation (its
 CAN time) to the collector is at most ``report_lag_p99_max_ms`` at p99; at most ``late_frames_max_pct`` % of the CAN
-frames were sent more than ``late_after_ms`` after their time (a worker that falls behind sends them late); no OBU
-queue overflowed."""
+frames were sent more than ``late_after_ms`` after their time (a worker that falls behind sends them late:
+:func:`late_after_ms`, one worker turn plus 30 ms; these values are the default 20 ms turns'); no OBU queue
+overflowed."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -204,9 +217,9 @@ def build_report(*, config: Mapping[str, Any], score: RunScore, actuations: Sequ
         "obu_cpu_ms_per_sim_s": per_obu_ms, "cpu_cores_used": total_cores,
         "worker_overruns": sum(int(lp.get("overruns", 0)) for lp in loops.values()),
         "worker_turns": sum(int(lp.get("turns", 0)) for lp in loops.values()),
-        "criteria": dict(REAL_TIME_CRITERIA),
+        "criteria": real_time_criteria(float(config.get("worker_tick_s", 0.02))),
     }
-    holds, why = real_time_verdict(realtime)
+    holds, why = real_time_verdict(realtime, realtime["criteria"])
     realtime["holds_real_time"] = holds
     realtime["not_real_time_because"] = why
     return {"config": dict(config), "calibration": calibration, "association": association, "latency_ms": latency,

@@ -15,7 +15,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from cvis.loadtest import LoadTestConfig, LoadTestResult, Progress, run_loadtest
-from cvis.loadtest_report import REAL_TIME_CRITERIA
+from cvis.loadtest_report import real_time_criteria
 from cvis.sim_run import SystemRunError
 
 __all__ = ["MAX_SIZES", "SWEEP_KEYS", "parse_sizes", "run_sweep", "sweep_row"]
@@ -101,5 +101,5 @@ def run_sweep(sizes: Sequence[int], base: LoadTestConfig, *,
         if on_done is not None:
             on_done(row)
     held = [r["vehicles"] for r in rows if r["holds_real_time"]]
-    return {"criteria": dict(REAL_TIME_CRITERIA), "sizes": list(sizes), "rows": rows, "reports": reports,
+    return {"criteria": real_time_criteria(base.worker_tick_s), "sizes": list(sizes), "rows": rows, "reports": reports,
             "largest_real_time": max(held) if held else None}

@@ -13,7 +13,7 @@ import pytest
 
 from cvis.cli import main as cvis_main
 from cvis.loadtest import default_obus_per_worker
-from cvis.loadtest_report import REAL_TIME_CRITERIA, REPORT_SECTIONS, real_time_verdict
+from cvis.loadtest_report import REAL_TIME_CRITERIA, REPORT_SECTIONS, real_time_criteria, real_time_verdict
 from cvis.loadtest_sweep import SWEEP_KEYS, parse_sizes, sweep_row
 from road_db.formats.json import save_road_db
 from road_db.models import Lane, RoadDatabase, Section
@@ -33,6 +33,7 @@ REPO = Path(__file__).resolve().parents[2]
     (["--vehicles", "0"], "error: --vehicles: 0: must be in [1, 5000]"),
     (["--duration", "5"], "error: --duration: 5 s: must be in [10, 3600] s"),
     (["--obus-per-worker", "0"], "error: --obus-per-worker: 0: must be in [1, 500]"),
+    (["--worker-tick-ms", "2"], "error: --worker-tick-ms: 2 ms: must be in [5, 200] ms"),
     (["--streams", "sumo"], "error: --streams: 'sumo': one of auto, corridor, topology"),
     (["--road-db", "/nonexistent/db.json"], "error: --road-db: no such file /nonexistent/db.json"),
 ])
@@ -64,6 +65,9 @@ def test_sweep_sizes_rows_and_the_real_time_verdict() -> None:
     held, why = real_time_verdict({**good, "real_time_factor": 0.9, "can_late_pct": 2.0})
     assert not held and len(why) == 2 and "real-time factor 0.9 < 0.98" in why[0]
     assert REAL_TIME_CRITERIA["late_after_ms"] == 50.0
+    # a frame waits on its bus up to one worker turn: with 40 ms turns it is late beyond 70 ms
+    slow = real_time_criteria(0.04)
+    assert slow["late_after_ms"] == pytest.approx(70.0) and slow["report_lag_p99_max_ms"] == 100.0
     assert default_obus_per_worker(200, cores=2) == 50 and default_obus_per_worker(3, cores=2) == 1
 
 
