@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import signal
 import threading
@@ -123,13 +124,13 @@ def worker_main(spec: WorkerSpec) -> None:
                 profiler.enable()
             loop.begin()
             while not stop.is_set() and time.monotonic() < deadline:
-                t0 = time.monotonic()
+                t0, c0 = time.monotonic(), time.thread_time()
                 if spec.can_bus == "virtual":
                     hub.pump()
                 for d, f in feeds:
                     n = f.take_unread() if f is not None else None
                     d.step(0.0, poll_bus=n is None or n > 0, frames=n)
-                stop.wait(loop.turn(t0, time.monotonic()))
+                stop.wait(loop.turn(t0, time.monotonic(), time.thread_time() - c0))
             loop.end()
             if profiler is not None and spec.profile_path is not None:
                 profiler.disable()
@@ -154,20 +155,29 @@ class _LoopStats:
         self.thread_cpu_s = self.process_cpu_s = 0.0
         self._next: float | None = None
         self._cpu0 = (0.0, 0.0)
+        self._t_begin = 0.0
+        self.longest: list[tuple[float, float, float]] = []  # (wall ms, thread CPU ms, s since begin), top 10
 
     def begin(self) -> None:
         """The loop starts: CPU clocks from here (the loop's thread, the whole process with zenoh's threads)."""
         self._cpu0 = (time.thread_time(), time.process_time())
+        self._t_begin = time.monotonic()
 
     def end(self) -> None:
         self.thread_cpu_s = time.thread_time() - self._cpu0[0]
         self.process_cpu_s = time.process_time() - self._cpu0[1]
 
-    def turn(self, t0: float, t1: float) -> float:
-        """Record a turn from ``t0`` to ``t1``; the seconds to wait before the next."""
+    def turn(self, t0: float, t1: float, cpu_s: float = math.nan) -> float:
+        """Record a turn from ``t0`` to ``t1`` (``cpu_s``: the loop thread's CPU in it); the seconds to wait before
+        the next. The ten longest turns are kept with their CPU: a long turn with little CPU was preempted or
+        blocked, one with as much CPU had that much work."""
         self.turns += 1
         self.busy_s += t1 - t0
         self.max_turn_s = max(self.max_turn_s, t1 - t0)
+        if len(self.longest) < 10 or t1 - t0 > self.longest[-1][0] * 1e-3:
+            self.longest.append((round(1e3 * (t1 - t0), 2), round(1e3 * cpu_s, 2), round(t0 - self._t_begin, 2)))
+            self.longest.sort(reverse=True)
+            del self.longest[10:]
         nxt = (self._next if self._next is not None else t0) + self.tick_s
         if nxt <= t1:
             self.overruns += 1
@@ -175,10 +185,11 @@ class _LoopStats:
         self._next = nxt
         return nxt - t1
 
-    def as_dict(self) -> dict[str, float | int]:
+    def as_dict(self) -> dict[str, float | int | list[list[float]]]:
         return {"tick_ms": 1e3 * self.tick_s, "turns": self.turns, "overruns": self.overruns,
                 "busy_s": round(self.busy_s, 3), "max_turn_ms": round(1e3 * self.max_turn_s, 2),
-                "loop_thread_cpu_s": round(self.thread_cpu_s, 3), "process_cpu_s": round(self.process_cpu_s, 3)}
+                "loop_thread_cpu_s": round(self.thread_cpu_s, 3), "process_cpu_s": round(self.process_cpu_s, 3),
+                "longest_turns_ms_cpu_ms_at_s": [list(t) for t in self.longest]}
 
 
 class WorkerProcess(DaemonProcess):
