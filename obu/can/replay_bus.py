@@ -121,19 +121,15 @@ class ReplayBus(can.BusABC):
             table = self._table
             wait_s = None
             if table is not None:
-                i = self._i
-                t_ns = table.t_ns[i] + self.offset_ns
-                now = self._clock_ns() if self.realtime else None
-                if now is None or t_ns <= now:
-                    self._i = i + 1
-                    msg = self._build(table, i, t_ns)
-                    if self._i == len(table):
-                        self._end(table)
+                due = self._pop_due(table)
+                if isinstance(due, float):
+                    wait_s = due
+                else:
+                    msg, t_ns, now = due
                     if self._filters is not None and not self._matches_filters(msg):
                         self.counters["feed_frames_filtered"] += 1
                         continue
                     return self._take(t_ns, msg, now), True
-                wait_s = (t_ns - now) * 1e-9
             if deadline is not None:
                 left = deadline - time.monotonic()
                 if left <= 0.0:
@@ -148,15 +144,9 @@ class ReplayBus(can.BusABC):
         filters itself, and going through it cost a microsecond a frame.)"""
         table = self._table
         if table is not None and self._filters is None:  # the fast path: a frame is due, no software filter
-            i = self._i
-            t_ns = table.t_ns[i] + self.offset_ns
-            now = self._clock_ns() if self.realtime else None
-            if now is None or t_ns <= now:
-                self._i = i + 1
-                msg = self._build(table, i, t_ns)
-                if self._i == len(table):
-                    self._end(table)
-                return self._take(t_ns, msg, now)
+            due = self._pop_due(table)
+            if not isinstance(due, float):
+                return self._take(due[1], due[0], due[2])
             if timeout == 0.0:
                 return None
         if self._done:
@@ -204,6 +194,20 @@ class ReplayBus(can.BusABC):
         self._stop.set()
 
     # -- internals -------------------------------------------------------------------------------------------------
+    def _pop_due(self, table: FrameTable) -> tuple[can.Message, int, int | None] | float:
+        """The next frame, taken, if the clock has reached it: ``(frame, its time, now)`` (now None: fast
+        replay); else the seconds until it is due."""
+        i = self._i
+        t_ns = table.t_ns[i] + self.offset_ns
+        now = self._clock_ns() if self.realtime else None
+        if now is not None and t_ns > now:
+            return (t_ns - now) * 1e-9
+        self._i = i + 1
+        msg = self._build(table, i, t_ns)
+        if self._i == len(table):
+            self._end(table)
+        return msg, t_ns, now
+
     def _build(self, table: FrameTable, i: int, t_ns: int) -> can.Message:
         special = table.special.get(i) if table.special else None
         if special is not None:
