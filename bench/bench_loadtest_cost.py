@@ -6,11 +6,14 @@ per turn, over a simulated run of the load-test ring where every car drives for 
 the RSUs would send (:func:`rsu.calibration.build_calibration` of every actuation) are put on the session when due,
 so the OBUs track as in a load test. Reported: CPU seconds per simulated second per OBU, of the process (zenoh's
 threads included) and of the loop's thread alone; the loop's share by part with ``CVIS_BENCH_PROFILE=1`` (cProfile
-on the thread's CPU time, which slows it down).
+on the thread's CPU time, which slows it down). ``CVIS_BENCH_TICK_MS`` (default 20) sets the simulated turn;
+``CVIS_BENCH_SLEEP_MS`` (default 0) sleeps that long of wall time after each turn, as a paced loop does (on this VM
+the same code then costs more: caches and the CPU's state go cold while the process sleeps).
 
 This is what ``cvis loadtest`` spends per hosted OBU, without the wait for the wall clock, so it is robust to other
 work sharing the CPU (that work still slows the caches). Run: ``python -m bench loadtest_cost``
-(``CVIS_BENCH_OBUS=25``, ``CVIS_BENCH_DURATION=60``, ``CVIS_BENCH_CAN_BUS=replay``).
+(``CVIS_BENCH_OBUS=25``, ``CVIS_BENCH_DURATION=60``, ``CVIS_BENCH_CAN_BUS=replay``, ``CVIS_BENCH_TICK_MS=20``,
+``CVIS_BENCH_SLEEP_MS=0``).
 """
 
 from __future__ import annotations
@@ -43,7 +46,8 @@ RING = Path(default_db_path()).with_name("ring.json")
 TICK_NS = 20_000_000
 
 
-def measure(obus: int, duration_s: float, profile: bool = False, can_bus: str = "replay") -> dict[str, float]:
+def measure(obus: int, duration_s: float, profile: bool = False, can_bus: str = "replay", tick_ns: int = TICK_NS,
+            sleep_s: float = 0.0) -> dict[str, float]:
     index = RoadIndex.build(load_road_db(RING))
     with tempfile.TemporaryDirectory(prefix="cvis-bench-cost-") as tmp:
         run = Path(tmp) / "run"
@@ -81,7 +85,9 @@ def measure(obus: int, duration_s: float, profile: bool = False, can_bus: str = 
             if prof is not None:
                 prof.enable()
             while now[0] < end:
-                now[0] += TICK_NS
+                if sleep_s > 0.0:
+                    time.sleep(sleep_s)
+                now[0] += tick_ns
                 sent = 0
                 while ci < len(cals) and cals[ci][0] <= now[0]:
                     msg = cals[ci][1]
@@ -121,8 +127,15 @@ def main() -> None:
     can_bus = os.environ.get("CVIS_BENCH_CAN_BUS", "replay")
     if can_bus not in ("replay", "virtual"):
         raise SystemExit(f"error: CVIS_BENCH_CAN_BUS={can_bus!r}: one of replay, virtual")
-    r = measure(obus, duration_s, profile=os.environ.get("CVIS_BENCH_PROFILE") == "1", can_bus=can_bus)
-    print(f"{int(r['obus'])} OBUs on the ring ({can_bus} CAN bus), {r['sim_s']:g} s simulated in "
+    tick_ms = float(os.environ.get("CVIS_BENCH_TICK_MS", "20"))
+    sleep_ms = float(os.environ.get("CVIS_BENCH_SLEEP_MS", "0"))
+    if not (1.0 <= tick_ms <= 1000.0 and 0.0 <= sleep_ms <= 1000.0):
+        raise SystemExit(f"error: CVIS_BENCH_TICK_MS={tick_ms:g} must be in [1, 1000], "
+                         f"CVIS_BENCH_SLEEP_MS={sleep_ms:g} in [0, 1000]")
+    r = measure(obus, duration_s, profile=os.environ.get("CVIS_BENCH_PROFILE") == "1", can_bus=can_bus,
+                tick_ns=round(tick_ms * 1e6), sleep_s=sleep_ms / 1e3)
+    print(f"{int(r['obus'])} OBUs on the ring ({can_bus} CAN bus, {tick_ms:g} ms turns, {sleep_ms:g} ms sleeps), "
+          f"{r['sim_s']:g} s simulated in "
           f"{r['wall_s']:.1f} s of wall time: "
           f"{r['process_ms_per_sim_s_per_obu']:.2f} ms CPU per simulated s per OBU (process), "
           f"{r['loop_thread_ms_per_sim_s_per_obu']:.2f} ms (the loop's thread); {int(r['frames'])} CAN frames, "
