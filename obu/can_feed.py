@@ -100,24 +100,37 @@ _SKIP = (-1, None)
 """What :func:`_candump_line` returns for a frame whose ID is not wanted."""
 
 
+def _candump_fields(parts: list[str]) -> tuple[int, int, bool, bool, str] | None:
+    """The fast path of a split candump line: ``(log time ns, ID, extended, received, hex payload)`` of a classic data
+    frame with a plain timestamp; None for any other line (remote, error and FD frames, odd timestamps: python-can's
+    reader reads those). Raises ValueError for an ID that is not hex."""
+    if len(parts) not in (3, 4) or parts[0][:1] != "(" or parts[0][-1:] != ")":
+        return None
+    can_id, _, data = parts[2].partition("#")
+    sec, _, frac = parts[0][1:-1].partition(".")
+    if not (sec.isdigit() and (not frac or frac.isdigit()) and data[:1] not in ("#", "r", "R") and len(can_id) <= 8):
+        return None
+    ident = int(can_id, 16)
+    if ident & _CAN_ERR_FLAG:
+        return None
+    return (int(sec) * 1_000_000_000 + int(frac.ljust(9, "0")[:9] or "0"), ident, len(can_id) > 3,
+            len(parts) == 3 or parts[3].lower() == "r", data)
+
+
 def _candump_line(line: str, wanted: frozenset[int] | None = None) -> tuple[int, can.Message | None] | None:
     """(log time ns, frame) of one candump line; None for a blank line; :data:`_SKIP` for a frame whose ID is not
     in ``wanted`` (judged on the ID alone on the fast path). Raises ValueError for a bad line."""
     parts = line.split()
     if not parts:
         return None
-    if len(parts) in (3, 4) and parts[0][:1] == "(" and parts[0][-1:] == ")":
-        can_id, _, data = parts[2].partition("#")
-        sec, _, frac = parts[0][1:-1].partition(".")
-        if sec.isdigit() and (not frac or frac.isdigit()) and data[:1] not in ("#", "r", "R") and len(can_id) <= 8:
-            ident = int(can_id, 16)
-            if not ident & _CAN_ERR_FLAG:
-                if wanted is not None and ident not in wanted:
-                    return _SKIP
-                payload = bytearray.fromhex(data)
-                return (int(sec) * 1_000_000_000 + int(frac.ljust(9, "0")[:9] or "0"),
-                        _Frame(timestamp=0.0, arbitration_id=ident, is_extended_id=len(can_id) > 3, data=payload,
-                               dlc=len(payload), is_rx=len(parts) == 3 or parts[3].lower() == "r"))
+    fields = _candump_fields(parts)
+    if fields is not None:
+        t_ns, ident, extended, rx, data = fields
+        if wanted is not None and ident not in wanted:
+            return _SKIP
+        payload = bytearray.fromhex(data)
+        return t_ns, _Frame(timestamp=0.0, arbitration_id=ident, is_extended_id=extended, data=payload,
+                            dlc=len(payload), is_rx=rx)
     for msg in CanutilsLogReader(io.StringIO(line)):  # remote, error and FD frames, odd timestamps: python-can's
         if wanted is not None and not msg.is_error_frame and msg.arbitration_id not in wanted:
             return _SKIP

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import can
 
-from obu.can_feed import _CAN_ERR_FLAG, _SKIP, _candump_line, iter_log_frames
+from obu.can_feed import _candump_fields, _candump_line, iter_log_frames
 
 __all__ = ["FrameTable", "load_frame_table"]
 
@@ -80,8 +80,8 @@ def load_frame_table(path: str | Path, wanted_ids: frozenset[int] | None = None)
 
 
 def _load_candump(path: Path, wanted: frozenset[int] | None, table: FrameTable) -> None:
-    """The candump fast path: ``(sec.frac) channel ID#DATA [R|T]`` lines parsed inline (as
-    :func:`obu.can_feed._candump_line` does, without building a message); any other line through it."""
+    """The candump fast path (:func:`obu.can_feed._candump_fields`, no message built, equal payloads shared); any
+    other line through :func:`obu.can_feed._candump_line`."""
     t_arr, id_arr, fl_arr, data = table.t_ns, table.ids, table.flags, table.data
     payloads: dict[str, bytes] = {}
     filtered = 0
@@ -90,49 +90,34 @@ def _load_candump(path: Path, wanted: frozenset[int] | None, table: FrameTable) 
             parts = line.split()
             if not parts:
                 continue
-            stamp = parts[0]
-            if len(parts) in (3, 4) and stamp[:1] == "(" and stamp[-1:] == ")":
-                can_id, _, hexdata = parts[2].partition("#")
-                sec, _, frac = stamp[1:-1].partition(".")
-                if (sec.isdigit() and (not frac or frac.isdigit()) and hexdata[:1] not in ("#", "r", "R")
-                        and len(can_id) <= 8):
-                    try:
-                        ident = int(can_id, 16)
-                    except ValueError as exc:
-                        table.error = f"{path}:{n}: not a candump frame: {line.strip()[:80]!r} ({exc})"
-                        break
-                    if not ident & _CAN_ERR_FLAG:
-                        if wanted is not None and ident not in wanted:
-                            filtered += 1
-                            continue
-                        payload = payloads.get(hexdata)
-                        if payload is None:
-                            try:
-                                payload = payloads[hexdata] = bytes.fromhex(hexdata)
-                            except ValueError as exc:
-                                table.error = f"{path}:{n}: not a candump frame: {line.strip()[:80]!r} ({exc})"
-                                break
-                        rx = len(parts) == 3 or parts[3].lower() == "r"
-                        t_arr.append(int(sec) * 1_000_000_000 + int(frac.ljust(9, "0")[:9] or "0"))
-                        id_arr.append(ident)
-                        fl_arr.append((_EXT if len(can_id) > 3 else 0) | (_RX if rx else 0))
-                        data.append(payload)
-                        if not rx:
-                            table.special[len(t_arr) - 1] = _message(table, len(t_arr) - 1)
+            try:
+                fields = _candump_fields(parts)
+                if fields is None:  # remote, error and FD frames, odd timestamps
+                    frame = _candump_line(line, wanted)
+                    if frame is None:
                         continue
-            try:  # remote, error and FD frames, odd timestamps, or a bad line
-                frame = _candump_line(line, wanted)
+                    t_ns, msg = frame
+                    if msg is None:
+                        filtered += 1
+                    elif not msg.is_error_frame:
+                        table.append_message(t_ns, msg)
+                    continue
+                t_ns, ident, extended, rx, hexdata = fields
+                if wanted is not None and ident not in wanted:
+                    filtered += 1
+                    continue
+                payload = payloads.get(hexdata)
+                if payload is None:
+                    payload = payloads[hexdata] = bytes.fromhex(hexdata)
             except (ValueError, IndexError) as exc:
                 table.error = f"{path}:{n}: not a candump frame: {line.strip()[:80]!r} ({exc})"
                 break
-            if frame is None:
-                continue
-            t_ns, msg = frame
-            if frame is _SKIP or msg is None:
-                filtered += 1
-                continue
-            if not msg.is_error_frame:
-                table.append_message(t_ns, msg)
+            t_arr.append(t_ns)
+            id_arr.append(ident)
+            fl_arr.append((_EXT if extended else 0) | (_RX if rx else 0))
+            data.append(payload)
+            if not rx:
+                table.special[len(t_arr) - 1] = _message(table, len(t_arr) - 1)
     table.filtered = filtered
 
 
