@@ -100,7 +100,9 @@ def measure(obus: int, duration_s: float, profile: bool = False, can_bus: str = 
                     hub.pump()
                 for d, f in feeds:
                     n = f.take_unread() if f is not None else None
-                    d.step(0.0, poll_bus=n is None or n > 0, frames=n)
+                    d.step(0.0, poll_bus=n is None or n > 0, frames=n, flush=False)
+                for d, _ in feeds:  # the turn's reports together: zenoh batches them (obu.report_outbox)
+                    d.flush_reports()
             if prof is not None:
                 prof.disable()
             c1, th1, w1 = time.process_time(), time.thread_time(), time.perf_counter()

@@ -129,7 +129,9 @@ def worker_main(spec: WorkerSpec) -> None:
                     hub.pump()
                 for d, f in feeds:
                     n = f.take_unread() if f is not None else None
-                    d.step(0.0, poll_bus=n is None or n > 0, frames=n)
+                    d.step(0.0, poll_bus=n is None or n > 0, frames=n, flush=False)
+                for d, _ in feeds:  # the turn's reports together: zenoh batches them (obu.report_outbox)
+                    d.flush_reports()
                 stop.wait(loop.turn(t0, time.monotonic(), time.thread_time() - c0))
             loop.end()
             if profiler is not None and spec.profile_path is not None:

@@ -22,11 +22,16 @@ the paths to it, as intervals over the lanes the vehicle may take:
 Distances are metres from A's entry edge to B's entry edge; the search is bounded by ``max_distance_m`` and by
 ``max_expansions`` section visits (``complete`` is False when that bound cut it short: the caller must then not
 conclude that a loop is unreachable).
+
+The result depends on the database and the arguments only, so it is memoised per database (weakly: it goes with
+the index): every OBU of a process shares one search per loop. A search takes a few ms on the load-test ring; 50
+OBUs of a load-test worker crossing their first loops together each ran it (a burst of CPU at the first wave).
 """
 
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,10 +110,24 @@ def _merge(paths: list[LoopPath]) -> tuple[LoopPath, ...]:
     return tuple(out)
 
 
+_MEMO: weakref.WeakKeyDictionary[RoadIndex, dict[tuple[str, float, int], PathSet]] = weakref.WeakKeyDictionary()
+
+
 def loop_paths(index: RoadIndex, from_loop_id: str, max_distance_m: float, *,
                max_expansions: int = 2000) -> PathSet:
     """The loops reachable from ``from_loop_id`` within ``max_distance_m`` and the driving distances of the paths
-    to them (module docstring). Raises ``LookupError`` for an unknown loop."""
+    to them (module docstring; memoised per database). Raises ``LookupError`` for an unknown loop."""
+    memo = _MEMO.get(index)
+    if memo is None:
+        memo = _MEMO[index] = {}
+    key = (from_loop_id, float(max_distance_m), max_expansions)
+    found = memo.get(key)
+    if found is None:
+        found = memo[key] = _search(index, from_loop_id, max_distance_m, max_expansions)
+    return found
+
+
+def _search(index: RoadIndex, from_loop_id: str, max_distance_m: float, max_expansions: int) -> PathSet:
     src = index.loop(from_loop_id)
     found: dict[str, list[LoopPath]] = {}
     # (section, entered at s, loops strictly after s, distance interval so far, turn so far)

@@ -33,7 +33,8 @@ flags ``can_timeout`` and degrades then loses the status).
 On the network, for vehicle ``V``
 ---------------------------------
 * ``cvis/v1/position/{section}/V`` -- each PositionReport, one publisher per key declared on first use and kept
-  (:data:`protocol.keys.POSITION_QOS`); its envelope ``seq`` is the daemon's one counter for everything ``V``
+  (:data:`protocol.keys.POSITION_QOS`), put at the end of the step that made it (:mod:`obu.report_outbox`); its
+  envelope ``seq`` is the daemon's one counter for everything ``V``
   sends (reports and heartbeats), starting at the start time in microseconds (``time_ns() // 1000``) like the RSU's;
 * ``cvis/v1/latest/V`` -- queryable answering with the last report's bytes (an error reply before the first);
 * ``cvis/v1/alive/obu/V`` -- liveliness token;
@@ -73,13 +74,14 @@ import can
 import zenoh
 
 from cvis.net import open_session_retrying
-from cvis.pubsub import declare_publisher, reply
+from cvis.pubsub import reply
 from obu.can.decoder import FrameDecoder
 from obu.can.listener import SampleListener
 from obu.can.replay_bus import ReplayBus
 from obu.can.source import CanSettings, can_filters_for, open_bus
 from obu.can_feed import FeedError, FeedOpener, LogFeed, log_offset_ns, open_log_feed
 from obu.profile import VehicleProfile
+from obu.report_outbox import ReportOutbox
 from obu.sample import MotionSample
 from obu.settings import ObuSettings, apply_start_pose, tracker_config
 from obu.state_file import StateKeeper
@@ -90,13 +92,11 @@ from protocol.codec import decode_calibration, encode
 from protocol.errors import ProtocolError
 from protocol.ids import MAX_FLAGS
 from protocol.keys import (
-    POSITION_QOS,
     alive_key,
     calibration_all_selector,
     calibration_section_selector,
     latest_key,
     parse_calibration_key,
-    position_key_for,
     status_key,
 )
 from protocol.position import PositionReport
@@ -199,7 +199,7 @@ class ObuDaemon:
         self._next_state_check = 0.0
         self.latest: PositionReport | None = None
         self._latest_bytes: bytes | None = None
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._outbox = ReportOutbox(session, self.counters, self._warn)
         self._subscribers: dict[str, zenoh.Subscriber[None]] = {}
         self._sub_section: str | None = None
         self._link_up = False
@@ -219,7 +219,6 @@ class ObuDaemon:
         self._polled: list[_Item] | None = None
         self._held: list[_Cal] = []
         self._any_sample = False
-        self._keys: dict[str | None, str] = {}
         self._started = False
         self._closed = False
 
@@ -334,6 +333,7 @@ class ObuDaemon:
         for cal in self._held:  # calibrations still waiting for their samples
             self.tracker.on_calibration(cal.msg, cal.received_at_ns)
         self._held = []
+        self._outbox.flush()  # reports a host did not flush yet
         self._save_state(final=True)
         self.tracker.drain_outcomes()
         try:
@@ -357,17 +357,21 @@ class ObuDaemon:
 
     # --- the main loop -------------------------------------------------------------------------------------------
 
-    def step(self, timeout_s: float, *, poll_bus: bool = True, frames: int | None = None) -> bool:
-        """One main-loop turn: wait up to ``timeout_s`` for input, process it, serve queries, keep up the
-        subscriptions and the state file. Returns False once a replay with ``exit_at_end`` is over.
-        With ``poll_can`` the host may say what waits on the bus: ``poll_bus=False``, nothing (it is not read this
-        turn); ``frames``, that many frames (read exactly those, not once more to find it empty)."""
+    def step(self, timeout_s: float, *, poll_bus: bool = True, frames: int | None = None, flush: bool = True) -> bool:
+        """One main-loop turn: wait up to ``timeout_s`` for input, process it, publish the reports made, serve
+        queries, keep up the subscriptions and the state file. Returns False once a replay with ``exit_at_end`` is
+        over. With ``poll_can`` the host may say what waits on the bus: ``poll_bus=False``, nothing (it is not read
+        this turn); ``frames``, that many frames (read exactly those, not once more to find it empty).
+        ``flush=False``: the reports made wait for :meth:`flush_reports` (a host stepping many OBUs puts all of a
+        turn's reports together, which zenoh batches: :mod:`obu.report_outbox`)."""
         if self._poll_can and poll_bus:
             self._poll_bus(_MAX_POLL if frames is None else min(frames, _MAX_POLL), frames is None)
         items = self._drain(timeout_s)
         if items or self._held:
             self._process(items)
         self._clock_report()
+        if flush:
+            self._outbox.flush()
         self._serve()
         now = self._mono()
         if now >= self._next_state_check:
@@ -379,8 +383,13 @@ class ObuDaemon:
                 and now - self._last_sample_mono > self._silence_s:
             self.tracker.flush(self._clock_ns())
             self._log_outcomes()
+            self._outbox.flush()
             return False
         return True
+
+    def flush_reports(self) -> int:
+        """Put the reports made by steps with ``flush=False``; returns how many were put."""
+        return self._outbox.flush()
 
     def _poll_bus(self, limit: int, until_empty: bool) -> None:
         """``poll_can``: hand up to ``limit`` frames waiting on the bus to the listener (which never raises); with
@@ -508,19 +517,7 @@ class ObuDaemon:
         data = encode(rep)
         self.latest = rep
         self._latest_bytes = data
-        key = self._keys.get(rep.section_id)
-        if key is None:
-            key = self._keys[rep.section_id] = position_key_for(rep)
-        try:
-            pub = self._publishers.get(key)
-            if pub is None:
-                pub = self._publishers[key] = declare_publisher(self.session, key, POSITION_QOS)
-            pub.put(data)
-        except zenoh.ZError as exc:
-            self.counters["publish_errors"] += 1
-            self._warn("publish_error", f"publishing on {key}: {exc}")
-        else:
-            self.counters["reports_published"] += 1
+        self._outbox.add(rep, data)  # put at the end of the step (or by the host's flush_reports)
         if rep.section_id is not None and rep.section_id != self._sub_section:
             self._follow(rep.section_id)
 
@@ -550,9 +547,7 @@ class ObuDaemon:
         for sub in self._subscribers.values():
             _undeclare(sub)
         self._subscribers.clear()
-        for pub in self._publishers.values():
-            _undeclare(pub)
-        self._publishers.clear()
+        self._outbox.undeclare_all()
 
     @property
     def subscriptions(self) -> tuple[str, ...]:

@@ -113,7 +113,7 @@ def _path_length_m(path: list[tuple[float, float]]) -> float:
     return sum(math.hypot(x1 - x0, y1 - y0) for (x0, y0), (x1, y1) in itertools.pairwise(path))
 
 
-@dataclass(frozen=True, slots=True, eq=False, repr=False)
+@dataclass(frozen=True, slots=True, eq=False, repr=False, weakref_slot=True)  # weakref: per-index caches elsewhere
 class RoadIndex:
     """The road database, indexed for fast pure queries. Immutable; build with :meth:`RoadIndex.build`."""
 
