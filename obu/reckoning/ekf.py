@@ -143,6 +143,8 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
         self._hist_max = cfg.history_max_samples
         self._ckpts: deque[Snapshot] = deque()
         self._meas: deque[PoseMeasurement] = deque()  # pose measurements in the history, re-applied on replay
+        self._at_memo: dict[int, tuple[int, ReckonedState]] = {}  # state_at's memo (history.py)
+        self._rewound_ck_ns = -1
 
     # ------------------------------------------------------------------ per-sample path
     def step(self, sample: MotionSample) -> None:
@@ -358,6 +360,7 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
         if fix.t_ns < self._last_fix_t_ns:
             self.counters["fixes_rejected"] += 1
             return FixResult(fix.t_ns, FixStatus.REJECTED_TOO_OLD, math.nan, math.nan, math.nan, math.nan)
+        self._forget_past()  # the history after fix.t_ns is re-integrated (even for a rejected fix)
         now = self._snapshot()
         if self._t_ns < 0:  # no sample yet: the fix time starts the time line
             self._t_ns = fix.t_ns

@@ -32,6 +32,7 @@ I_T_NS = SNAP_FIELDS.index("_t_ns")
 I_PV = SNAP_FIELDS.index("_pv")
 
 Snapshot = tuple[tuple[Any, ...], np.ndarray]
+_MEMO_MAX = 256  # memoised past states (cleared when full)
 HistItem = tuple[int, float, float, float | None, int]
 
 
@@ -51,6 +52,8 @@ class HistoryMixin:
     _evicted_t_ns: int
     _ckpts: deque[Snapshot]
     _meas: deque[PoseMeasurement]
+    _at_memo: dict[int, tuple[int, ReckonedState]]
+    _rewound_ck_ns: int
     counters: dict[str, int]
 
     if TYPE_CHECKING:
@@ -105,6 +108,7 @@ class HistoryMixin:
         t_ck = ck[idx][0][I_T_NS]
         if t_ck < self._evicted_t_ns:
             return False  # samples after the checkpoint were evicted (history_max_samples)
+        self._rewound_ck_ns = t_ck
         self._restore(ck[idx])
         while len(ck) > idx + 1:
             ck.pop()
@@ -142,11 +146,36 @@ class HistoryMixin:
                     k += 1
 
     def state_at(self, t_ns: int) -> ReckonedState | None:
-        """State at a past time within the history (None outside it, or in the future). Does not change the filter."""
+        """State at a past time within the history (None outside it, or in the future). Does not change the filter.
+
+        Memoised: a past state depends only on the checkpoint at or before it and the inputs up to the first one
+        after it, which new samples do not change (nor pose measurements, made at the current time); a loop fix,
+        which rewrites the history after its time, clears the memo (:meth:`_forget_past`), and a memoised state
+        whose checkpoint has left the history is not used. The association asks for the same actuation times at
+        every round of a pending decision, each a replay from a checkpoint."""
         if self._t_ns < 0 or t_ns > self._t_ns:
             return None
         if t_ns == self._t_ns:
             return self.state()
+        memo = self._at_memo
+        hit = memo.get(t_ns)
+        if hit is not None:
+            t_ck = hit[0]
+            if self._ckpts and self._ckpts[0][0][I_T_NS] <= t_ck and t_ck >= self._evicted_t_ns:
+                return hit[1]
+            del memo[t_ns]
+        st = self._state_at(t_ns)
+        if st is not None:
+            if len(memo) >= _MEMO_MAX:
+                memo.clear()
+            memo[t_ns] = (self._rewound_ck_ns, st)
+        return st
+
+    def _forget_past(self) -> None:
+        """The history before now is about to be rewritten (a loop fix): memoised past states no longer hold."""
+        self._at_memo.clear()
+
+    def _state_at(self, t_ns: int) -> ReckonedState | None:
         now = self._snapshot()
         ckpts = list(self._ckpts)
         counters = dict(self.counters)

@@ -410,3 +410,48 @@ def test_state_covariance_is_the_pending_block_propagated_after_every_kind_of_ch
             rk.set_pose(1.0, 2.0, 0.3, sigma_along_m=0.5, sigma_across_m=0.2, sigma_heading_rad=0.01)
         check()
     assert 0 in seen and max(seen) > 1  # both a committed block (no pending samples) and pending ones were checked
+
+
+def test_memoised_past_states_equal_a_fresh_replay_through_samples_pose_updates_and_fixes() -> None:
+    """``state_at`` memoises past states; every answer must equal the replay a memo-less call makes
+    (``_state_at``), after new samples, pose measurements at the current time, an applied fix and a rejected one."""
+    rk = Reckoner(GEOM, ReckonerConfig(fix_gate_mahalanobis=4.0))
+    samples = straight_samples(8.0, steering_rad=math.radians(20.0))
+    rk.apply_fix(straight_fix(0, 15.0))
+    asked = [samples[k].t_ns + 3_000_000 for k in (20, 90, 160, 240, 330)]  # between samples: interpolated
+
+    def check() -> int:
+        hits = 0
+        for t in asked:
+            if t >= rk.t_ns:
+                continue
+            had = t in rk._at_memo
+            memo = rk.state_at(t)
+            assert memo == rk._state_at(t)
+            hits += had
+        return hits
+
+    hits = 0
+    for k, s in enumerate(samples):
+        rk.step(s)
+        if k % 7 == 0:
+            hits += check()
+        if k == 200:  # a pose measurement now (keeps the past)
+            st = rk.state()
+            assert st is not None
+            rk.update_pose(st.t_ns, st.x_m + 0.1, st.y_m, st.heading_rad, sigma_across_m=0.3)
+            hits += check()
+        if k == 260:  # a loop fix in the past rewrites the history after it
+            past = rk.state_at(samples[230].t_ns)
+            assert past is not None
+            bx, by = past.front_bumper_xy(GEOM)
+            assert rk.apply_fix(LoopFix(samples[230].t_ns, bx + 0.3, by, past.heading_rad)).applied
+            assert not rk._at_memo
+            hits += check()
+        if k == 300:  # a rejected fix re-integrates too
+            far = rk.state_at(samples[280].t_ns)
+            assert far is not None
+            res = rk.apply_fix(LoopFix(samples[280].t_ns, far.x_m + 30.0, far.y_m, far.heading_rad))
+            assert res.status is FixStatus.REJECTED_GATE
+            hits += check()
+    assert hits > 20  # the memo was used
