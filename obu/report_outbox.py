@@ -7,8 +7,9 @@ makes one TCP write per report and wakes the router, and then each subscriber, o
 end of a turn they leave in a few batches. Measured with the load test's traffic (``python -m bench
 report_batching``: four client sessions of 50 keys, 2,000 reports a second of ~1 kB through one router to one
 subscriber; this machine): the router at 8.1 % and the subscriber at 7.4 % of a core with the puts spread over each
-20 ms turn, 3.1 % and 3.2 % with each turn's puts together. A report then leaves at most one step later than it was made (a few ms in a 50-OBU worker's turn; an OBU
-alone on its computer flushes at the end of every step, microseconds later).
+20 ms turn, 3.1 % and 3.2 % with each turn's puts together. A report then leaves at most one step later than it
+was made (a few ms in a 50-OBU worker's turn; an OBU alone on its computer flushes at the end of every step,
+microseconds later).
 """
 
 from __future__ import annotations
