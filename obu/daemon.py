@@ -1,12 +1,14 @@
 """The OBU daemon (``cvis obu run``): CAN bus + calibration messages -> :class:`obu.tracker.Tracker` -> Zenoh.
 
-Wiring only: the logic is the tracker (pure), :mod:`obu.subscriptions` (pure) and :mod:`obu.state_file`.
-:class:`ObuDaemon` is one vehicle; it is given an open zenoh session, so a process can host several (load tests).
+Wiring only: the logic is the tracker (pure), :mod:`obu.subscriptions` (pure) and :mod:`obu.state_file`; the
+daemon's parts are its inbox (:mod:`obu.daemon_inbox`), calibration subscriptions (:mod:`obu.daemon_subscriptions`)
+and report outbox (:mod:`obu.report_outbox`). :class:`ObuDaemon` is one vehicle; it is given an open zenoh session,
+so a process can host several (load tests).
 
 Threads
 -------
 * python-can's ``Notifier`` thread runs :class:`obu.can.listener.SampleListener` (decode, never stops on a bad
-  frame), whose callback puts each :class:`obu.sample.MotionSample` on the daemon's queue (with ``poll_can`` there is
+  frame), whose callback puts each :class:`obu.sample.MotionSample` in the daemon's inbox (with ``poll_can`` there is
   no Notifier: :meth:`ObuDaemon.step` reads the bus itself, for a host stepping many OBUs in one thread);
 * zenoh's threads run the calibration subscribers' callbacks, which only decode the payload, stamp its arrival
   time and put it (or a "bad payload" note) on the same queue -- they never call zenoh or block;
@@ -61,13 +63,11 @@ lost (the position stream only ever needs the newest).
 from __future__ import annotations
 
 import logging
-import queue
 import re
 import threading
 import time
 from collections.abc import Callable
 from contextlib import ExitStack
-from dataclasses import dataclass
 from typing import Any
 
 import can
@@ -80,25 +80,17 @@ from obu.can.listener import SampleListener
 from obu.can.replay_bus import ReplayBus
 from obu.can.source import CanSettings, can_filters_for, open_bus
 from obu.can_feed import FeedError, FeedOpener, LogFeed, log_offset_ns, open_log_feed
+from obu.daemon_inbox import BadInput, Inbox, InboxItem, QueuedCalibration
+from obu.daemon_subscriptions import CalibrationSubscriptions
 from obu.profile import VehicleProfile
 from obu.report_outbox import ReportOutbox
 from obu.sample import MotionSample
 from obu.settings import ObuSettings, apply_start_pose, tracker_config
 from obu.state_file import StateKeeper
-from obu.subscriptions import initial_sections, sections_to_subscribe
 from obu.tracker import Method, Tracker
-from protocol.calibration import CalibrationMessage
-from protocol.codec import decode_calibration, encode
-from protocol.errors import ProtocolError
+from protocol.codec import encode
 from protocol.ids import MAX_FLAGS
-from protocol.keys import (
-    alive_key,
-    calibration_all_selector,
-    calibration_section_selector,
-    latest_key,
-    parse_calibration_key,
-    status_key,
-)
+from protocol.keys import alive_key, latest_key, status_key
 from protocol.position import PositionReport
 from protocol.status import MAX_COUNTERS, Heartbeat
 from road_db.index import RoadIndex
@@ -117,27 +109,6 @@ _MAX_CAL_WAIT_NS = 2_000_000_000
 
 class DaemonError(RuntimeError):
     """The daemon cannot start: the message names the setting and the problem."""
-
-
-@dataclass(frozen=True, slots=True)
-class _Cal:
-    msg: CalibrationMessage
-    received_at_ns: int
-
-
-@dataclass(frozen=True, slots=True)
-class _Bad:
-    code: str
-    key: str
-    reason: str
-
-
-_Item = MotionSample | _Cal | _Bad
-
-
-def _undeclare(entity: Any) -> None:
-    """Undeclare a zenoh entity (its stub is untyped)."""
-    entity.undeclare()
 
 
 def _counter_name(name: str) -> str:
@@ -179,10 +150,8 @@ class ObuDaemon:
             "latest_queries", "bad_payloads", "key_mismatches", "queue_high_water", "queue_overflow",
             "subscription_changes", "router_reconnects",
         ), 0)
-        self._overflow_lock = threading.Lock()
-        self._overflow = 0
         self._logged: dict[str, int] = {}
-        self._queue: queue.Queue[_Item] = queue.Queue(maxsize=settings.queue_size)
+        self._inbox = Inbox(settings.queue_size, clock_ns, max_batch=_MAX_BATCH)
         self.state: StateKeeper | None = None
         params = None
         if settings.state.path is not None:
@@ -200,61 +169,26 @@ class ObuDaemon:
         self.latest: PositionReport | None = None
         self._latest_bytes: bytes | None = None
         self._outbox = ReportOutbox(session, self.counters, self._warn)
-        self._subscribers: dict[str, zenoh.Subscriber[None]] = {}
-        self._sub_section: str | None = None
+        self._subs = CalibrationSubscriptions(session, index, settings.subscriptions, self._inbox.on_calibration,
+                                              self.counters, self.vehicle_id)
         self._link_up = False
         self._stack = ExitStack()
         self._status_q: _Queryable | None = None
         self._latest_q: _Queryable | None = None
         self._decoder = FrameDecoder(profile)
         if settings.can.timestamps == "clock":
-            self._listener = SampleListener(self._decoder, self._put_sample, time_ns=lambda _msg: clock_ns())
+            self._listener = SampleListener(self._decoder, self._inbox.put_sample, time_ns=lambda _msg: clock_ns())
         else:
-            self._listener = SampleListener(self._decoder, self._put_sample)
+            self._listener = SampleListener(self._decoder, self._inbox.put_sample)
         self._bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None
         self.feed: LogFeed | None = None
         self._feed_opener = feed_opener
         self._poll_can = poll_can
-        self._polled: list[_Item] | None = None
-        self._held: list[_Cal] = []
+        self._held: list[QueuedCalibration] = []
         self._any_sample = False
         self._started = False
         self._closed = False
-
-    # --- callbacks (other threads): enqueue only ------------------------------------------------------------------
-
-    def _put(self, item: _Item) -> None:
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
-            with self._overflow_lock:
-                self._overflow += 1
-
-    def _put_sample(self, sample: MotionSample) -> None:
-        if self._polled is not None:  # poll_can: the main thread is polling, no queue needed
-            self._polled.append(sample)
-            return
-        self._put(sample)
-
-    def _on_calibration(self, sample: zenoh.Sample) -> None:
-        """Zenoh callback: decode and enqueue, nothing else (never raises)."""
-        received = self._clock_ns()
-        key = "?"
-        try:
-            key = str(sample.key_expr)
-            msg = decode_calibration(sample.payload.to_bytes())
-            where = parse_calibration_key(key)
-        except ProtocolError as exc:
-            self._put(_Bad("bad_payload", key, str(exc)))
-            return
-        except Exception as exc:  # a callback must not raise into zenoh
-            self._put(_Bad("bad_payload", key, f"{type(exc).__name__}: {exc}"))
-            return
-        if (where.section_id, where.loop_id) != (msg.section_id, msg.loop_id):
-            self._put(_Bad("key_mismatch", key, f"message of loop {msg.loop_id!r} on section {msg.section_id!r}"))
-            return
-        self._put(_Cal(msg, received))
 
     # --- lifecycle -----------------------------------------------------------------------------------------------
 
@@ -269,14 +203,11 @@ class ObuDaemon:
         self._status_q = st.enter_context(s.declare_queryable(status_key("obu", self.vehicle_id)))
         self._latest_q = st.enter_context(s.declare_queryable(latest_key(self.vehicle_id)))
         st.callback(self._undeclare_all)
-        sub = self.settings.subscriptions
-        first = initial_sections(self.index, self.settings.start.section_id, max_depth=sub.depth,
-                                 max_distance_m=sub.max_distance_m)
-        self._subscribe(None if first is None else {calibration_section_selector(x) for x in first})
+        self._subs.start(self.settings.start.section_id)
         self._open_can()
         self._link_up = self._has_link()
         log.info("obu %s started: profile %s, method %s, %s", self.vehicle_id, self.profile.name,
-                 self.tracker.method.value, ", ".join(sorted(self._subscribers)))
+                 self.tracker.method.value, ", ".join(self._subs.selectors))
 
     def _open_can(self) -> None:
         cfg = self.settings.can
@@ -366,7 +297,7 @@ class ObuDaemon:
         turn's reports together, which zenoh batches: :mod:`obu.report_outbox`)."""
         if self._poll_can and poll_bus:
             self._poll_bus(_MAX_POLL if frames is None else min(frames, _MAX_POLL), frames is None)
-        items = self._drain(timeout_s)
+        items = self._inbox.drain(timeout_s)
         if items or self._held:
             self._process(items)
         self._clock_report()
@@ -379,7 +310,7 @@ class ObuDaemon:
             self._update_link()
             self._save_state(final=False)
         feed = self.feed
-        if feed is not None and feed.done and self.settings.can.exit_at_end and self._queue.empty() \
+        if feed is not None and feed.done and self.settings.can.exit_at_end and self._inbox.empty() \
                 and now - self._last_sample_mono > self._silence_s:
             self.tracker.flush(self._clock_ns())
             self._log_outcomes()
@@ -398,7 +329,7 @@ class ObuDaemon:
         if bus is None:
             return
         on_message = self._listener.on_message_received
-        self._polled = []
+        self._inbox.begin_poll()
         try:
             for _ in range(limit):
                 msg = bus.recv(0.0)
@@ -410,30 +341,13 @@ class ObuDaemon:
         except (can.CanError, OSError, ValueError) as exc:
             self._listener.on_error(exc)
 
-    def _drain(self, timeout_s: float) -> list[_Item]:
-        polled, self._polled = self._polled or [], None
-        try:
-            first = self._queue.get(timeout=timeout_s) if timeout_s > 0 and not polled else self._queue.get_nowait()
-        except queue.Empty:
-            return polled
-        items = [*polled, first]
-        get = self._queue.get_nowait
-        try:
-            while len(items) < _MAX_BATCH:
-                items.append(get())
-        except queue.Empty:
-            pass
-        if len(items) > self.counters["queue_high_water"]:
-            self.counters["queue_high_water"] = len(items)
-        return items
-
-    def _process(self, items: list[_Item]) -> None:
+    def _process(self, items: list[InboxItem]) -> None:
         samples: list[MotionSample] = []
         cals, self._held = self._held, []
         for item in items:
             if isinstance(item, MotionSample):
                 samples.append(item)
-            elif isinstance(item, _Cal):
+            elif isinstance(item, QueuedCalibration):
                 cals.append(item)
             else:
                 self._bad(item)
@@ -460,7 +374,7 @@ class ObuDaemon:
                     tracker.on_calibration(cal.msg, cal.received_at_ns)
         self._log_outcomes()
 
-    def _bad(self, item: _Bad) -> None:
+    def _bad(self, item: BadInput) -> None:
         name = "key_mismatches" if item.code == "key_mismatch" else "bad_payloads"
         self.counters[name] += 1
         self._warn(item.code, f"calibration on {item.key}: {item.reason}")
@@ -518,41 +432,19 @@ class ObuDaemon:
         self.latest = rep
         self._latest_bytes = data
         self._outbox.add(rep, data)  # put at the end of the step (or by the host's flush_reports)
-        if rep.section_id is not None and rep.section_id != self._sub_section:
-            self._follow(rep.section_id)
+        if rep.section_id is not None:
+            self._subs.follow(rep.section_id)
 
     # --- subscriptions -------------------------------------------------------------------------------------------
 
-    def _follow(self, section_id: str) -> None:
-        sub = self.settings.subscriptions
-        previous = self._sub_section if sub.keep_previous else None
-        sections = sections_to_subscribe(self.index, section_id, previous=previous, max_depth=sub.depth,
-                                         max_distance_m=sub.max_distance_m)
-        self._sub_section = section_id
-        self._subscribe({calibration_section_selector(x) for x in sections})
-
-    def _subscribe(self, selectors: set[str] | None) -> None:
-        """Listen to exactly ``selectors`` (None: every calibration); new ones are declared before old ones go."""
-        wanted = {calibration_all_selector()} if selectors is None else selectors
-        if wanted == set(self._subscribers):
-            return
-        for sel in sorted(wanted - set(self._subscribers)):
-            self._subscribers[sel] = self.session.declare_subscriber(sel, self._on_calibration)
-        for sel in sorted(set(self._subscribers) - wanted):
-            _undeclare(self._subscribers.pop(sel))
-        self.counters["subscription_changes"] += 1
-        log.info("obu %s listens to %s", self.vehicle_id, ", ".join(sorted(wanted)))
-
     def _undeclare_all(self) -> None:
-        for sub in self._subscribers.values():
-            _undeclare(sub)
-        self._subscribers.clear()
+        self._subs.undeclare_all()
         self._outbox.undeclare_all()
 
     @property
     def subscriptions(self) -> tuple[str, ...]:
         """The calibration selectors listened to now."""
-        return tuple(sorted(self._subscribers))
+        return self._subs.selectors
 
     # --- status, queries, state ----------------------------------------------------------------------------------
 
@@ -571,8 +463,8 @@ class ObuDaemon:
 
     def all_counters(self) -> dict[str, int]:
         """Every counter of the daemon, its tracker, CAN listener and decoder, feed and state file."""
-        with self._overflow_lock:
-            self.counters["queue_overflow"] = self._overflow
+        self.counters["queue_overflow"] = self._inbox.overflow
+        self.counters["queue_high_water"] = self._inbox.high_water
         out: dict[str, int] = {}
         listener = self._listener.counters()
         out["frames"] = listener.pop("listener_frames")
@@ -603,7 +495,7 @@ class ObuDaemon:
             flags.append("can_silent")
         if self.feed is not None and self.feed.done:
             flags.append("replay_done")
-        if calibration_all_selector() in self._subscribers:
+        if self._subs.listening_all:
             flags.append("listening_all")
         return Heartbeat(
             sender_id=self.vehicle_id, seq=self._next_seq(), sent_at_ns=self._clock_ns(), role="obu",
