@@ -120,7 +120,7 @@ def run(
                          ] = None,
     channel: Annotated[str | None, typer.Option("--can-channel", help="CAN channel")] = None,
     bitrate: Annotated[int | None, typer.Option("--can-bitrate", help="CAN bit rate, bit/s")] = None,
-    can_log: Annotated[Path | None, typer.Option("--can-log", help="CAN log to replay onto a virtual bus")] = None,
+    can_log: Annotated[Path | None, typer.Option("--can-log", help="CAN log replayed as the bus")] = None,
     replay: Annotated[str | None, typer.Option("--replay", help="log replay pace: realtime or fast")] = None,
     epoch_ns: Annotated[int | None, typer.Option("--epoch-ns", help="UTC ns the log's file_t0 maps to")] = None,
     lead_s: Annotated[float | None, typer.Option("--lead-s", help="epoch = now + lead when --epoch-ns unset")

@@ -59,21 +59,21 @@ class _Group(BaseModel):
 
 
 class CanFeedSettings(_Group):
-    """Where the CAN frames come from: a live bus, or a recorded log replayed onto a python-can ``virtual`` bus.
+    """Where the CAN frames come from: a live bus, or a recorded log replayed as a python-can bus.
 
     * live: ``interface`` (``socketcan``, ``pcan``, ``kvaser``, ``virtual``, ...) + ``channel`` (+ ``bitrate``);
       frame times are the bus receive times;
-    * replay: ``log_file`` (any format ``can.LogReader`` reads, e.g. a sim run's ``can/<vehicle>.log``). A thread
-      of the daemon (:mod:`obu.can_feed`) sends the frames onto the ``virtual`` channel ``channel`` (default
-      ``obu_<vehicle_id>``), and the OBU reads that channel through python-can as it would a vehicle's bus. A frame
-      recorded at ``t`` is given the time ``t + epoch_ns - file_t0_ns`` (the common clock shared with the RSUs);
-      ``replay = "realtime"`` sends it when the wall clock reaches that time, ``"fast"`` as fast as possible. The
-      epoch is ``epoch_ns`` or, if not given, the daemon's start time plus ``lead_s``; ``file_t0_ns`` defaults to
-      the sim run's ``t0_ns`` when the log lies in a sim run (``<run>/can/<vehicle>.log`` next to
-      ``<run>/summary.json``, as the RSU's ``sim`` source maps it) and else to the log's first frame. Give the OBUs
-      and RSUs of a demo the same ``epoch_ns`` to share one time base. ``replay_via = "bus"`` skips the virtual
-      channel: the daemon's bus is a :class:`obu.can.replay_bus.ReplayBus` reading the log itself, paced by the
-      daemon's clock, with the same time mapping (what a load-test host uses).
+    * replay: ``log_file`` (any format ``can.LogReader`` reads, e.g. a sim run's ``can/<vehicle>.log``). By default
+      (``replay_via = "bus"``) the daemon's python-can bus is a :class:`obu.can.replay_bus.ReplayBus` reading the
+      log itself (interface ``cvis_replay``), paced by the daemon's clock, with the bus's ID filters applied before
+      a frame is built; with ``replay_via = "virtual"`` a thread of the daemon (:mod:`obu.can_feed`) sends the
+      frames onto the ``virtual`` channel ``channel`` (default ``obu_<vehicle_id>``), which the OBU reads as it
+      would a vehicle's bus. Either way a frame recorded at ``t`` is given the time ``t + epoch_ns - file_t0_ns`` (the
+      common clock shared with the RSUs); ``replay = "realtime"`` delivers it when the wall clock reaches that time,
+      ``"fast"`` as fast as possible. The epoch is ``epoch_ns`` or, if not given, the daemon's start time plus
+      ``lead_s``; ``file_t0_ns`` defaults to the sim run's ``t0_ns`` when the log lies in a sim run
+      (``<run>/can/<vehicle>.log`` next to ``<run>/summary.json``, as the RSU's ``sim`` source maps it) and else to
+      the log's first frame. Give the OBUs and RSUs of a demo the same ``epoch_ns`` to share one time base.
 
     Frame times must be on the common clock: ``timestamps = "bus"`` takes the bus receive time (UTC on socketcan
     and for the replay); ``"clock"`` stamps each frame with the daemon's clock when python-can hands it over, for
@@ -90,9 +90,9 @@ class CanFeedSettings(_Group):
     file_t0_ns: int | None = Field(default=None, ge=0, description="the log time mapped onto the epoch")
     exit_at_end: bool = Field(default=False, description="stop the daemon once the replay is done and processed")
     replay_via: Literal["virtual", "bus"] = Field(
-        default="virtual", description="virtual: a feeder thread sends the log onto a python-can virtual channel the "
-        "daemon reads; bus: the daemon's python-can bus is the log itself (obu.can.replay_bus, interface "
-        "cvis_replay: no second thread, no copy)")
+        default="bus", description="bus: the daemon's python-can bus is the log itself (obu.can.replay_bus, "
+        "interface cvis_replay: no second thread, no copy, the bus's ID filters); virtual: a feeder thread sends "
+        "the log onto a python-can virtual channel the daemon reads")
     late_after_s: float = Field(default=0.005, gt=0.0, le=60.0,
                                 description="a replayed frame delivered later than this after its time is late")
     timestamps: Literal["bus", "clock"] = Field(
