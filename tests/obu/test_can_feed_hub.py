@@ -124,7 +124,7 @@ def test_polling_obus_fed_by_one_hub_read_only_their_own_frames(tmp_path: Path) 
         for vid in ("car0", "car1"):
             settings = load_settings(None, {"vehicle_id": vid, "report_rate_hz": 10.0, "can": {
                 "log_file": str(out / "can" / f"{vid}.log"), "epoch_ns": epoch, "file_t0_ns": first_ns,
-                "channel": f"{vid}_{port}"}})
+                "channel": f"{vid}_{port}", "replay_via": "virtual"}})
             index, profile = load_resources(settings)
             daemons.append(ObuDaemon(settings, session, index, profile, feed_opener=hub.open_feed, poll_can=True))
         for d in daemons:
