@@ -15,10 +15,8 @@ import zenoh
 from cvis.net import ZenohSettings, zenoh_config
 from obu.can.replay_bus import ReplayBus
 from obu.can_feed import FeedError
-from obu.daemon import ObuDaemon
-from obu.settings import load_resources, load_settings
 from tests.conftest import free_tcp_port
-from tests.obu.polling import check_polled_counters, simulate_two_car_platoon
+from tests.obu.polling import check_polled_counters, replay_bus_daemons, simulate_two_car_platoon
 
 T0_NS = 1_700_000_000 * 10**9
 
@@ -149,13 +147,7 @@ def test_polling_obus_read_their_logs_as_buses(tmp_path: Path) -> None:
     conf = zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{port}"]))
     epoch = time.time_ns() + 300_000_000
     with zenoh.open(conf) as session:
-        daemons = []
-        for vid in ("car0", "car1"):
-            settings = load_settings(None, {"vehicle_id": vid, "report_rate_hz": 10.0, "can": {
-                "log_file": str(out / "can" / f"{vid}.log"), "epoch_ns": epoch, "file_t0_ns": first_ns,
-                "replay_via": "bus", "late_after_s": 0.5}})
-            index, profile = load_resources(settings)
-            daemons.append(ObuDaemon(settings, session, index, profile, poll_can=True))
+        daemons = replay_bus_daemons(session, out, first_ns, epoch)
         for d in daemons:
             d.start()
         try:

@@ -10,14 +10,12 @@ from pathlib import Path
 import zenoh
 
 from cvis.net import ZenohSettings, zenoh_config
-from obu.daemon import ObuDaemon
 from obu.report_outbox import ReportOutbox
-from obu.settings import load_resources, load_settings
 from protocol.codec import decode_position_report, encode
 from protocol.keys import position_all_selector, position_key
 from protocol.position import PositionReport, PositionStatus
 from tests.conftest import free_tcp_port
-from tests.obu.polling import simulate_two_car_platoon
+from tests.obu.polling import replay_bus_daemons, simulate_two_car_platoon
 
 
 def _report(seq: int, section_id: str | None) -> PositionReport:
@@ -107,13 +105,7 @@ def test_a_polled_daemon_puts_its_reports_when_its_host_flushes(tmp_path: Path) 
     epoch = time.time_ns() + 300_000_000
     with zenoh.open(listen) as session, zenoh.open(connect) as sub_session:
         sub = sub_session.declare_subscriber(position_all_selector(), on_sample)
-        daemons = []
-        for vid in ("car0", "car1"):
-            settings = load_settings(None, {"vehicle_id": vid, "report_rate_hz": 10.0, "can": {
-                "log_file": str(out / "can" / f"{vid}.log"), "epoch_ns": epoch, "file_t0_ns": first_ns,
-                "replay_via": "bus", "late_after_s": 0.5}})
-            index, profile = load_resources(settings)
-            daemons.append(ObuDaemon(settings, session, index, profile, poll_can=True))
+        daemons = replay_bus_daemons(session, out, first_ns, epoch)
         for d in daemons:
             d.start()
         unflushed_seen = 0
