@@ -16,8 +16,8 @@ applied (pure: no I/O, no clock; every input carries its time). :class:`obu.trac
 * Each candidate is gated (:func:`obu.association.gate`) on the reckoned state at its actuation time and, once the
   vehicle has an own fix at a loop A, on the **odometry-time signature** (:class:`obu.association.OdometryCheck`):
   the odometer distance since A's actuation time against the database's driving distances from A to the
-  candidate's loop (:func:`obu.association_paths.loop_paths`, cached per A), with the scale-error bound from the
-  reckoner's learned scale posterior (:func:`obu.association.odometry_scale_error`).
+  candidate's loop (:func:`obu.association_paths.loop_paths`, memoised per database), with the scale-error bound
+  from the reckoner's learned scale posterior (:func:`obu.association.odometry_scale_error`).
 * An accepted crossing is applied to the reckoner **at its actuation time** (method ``ours``; ``paper``: decided and
   applied at once), its fix widened in heading when the vehicle still turns at the loop; the tracker's
   ``on_applied`` callback does the rest (provenance, map matcher hint, map aider reset).
@@ -47,7 +47,7 @@ from obu.association import (
     odometry_scale_error,
     rival_window_s,
 )
-from obu.association_paths import PathSet, loop_paths
+from obu.association_paths import loop_paths
 from obu.fixes import FixError, HeadingEvidence, build_fix, check_message, heading_evidence, yaw_bias_sigma_rps
 from obu.reckoning.ekf import Reckoner
 from obu.reckoning.paper import PaperReckoner
@@ -159,7 +159,6 @@ class AssociationQueue:
         self._seen_order: deque[tuple[str, str, int]] = deque()
         self.last_fix_ns = -1
         self._last_loop: tuple[str, float] | None = None  # (loop of the last applied fix, odometer then)
-        self._paths: dict[str, PathSet] = {}
         self._now_ns = -1
         self._last_sample_ns: int | None = None
 
@@ -400,11 +399,9 @@ class AssociationQueue:
         travelled = state.distance_m - odometer_m
         if travelled > assoc.odometry_max_distance_m:
             return None
-        paths = self._paths.get(loop_id)
-        if paths is None:
-            horizon = (assoc.odometry_max_distance_m * (1.0 + assoc.odometry_scale_error_max)
-                       + assoc.odometry_slack_m + assoc.odometry_slack_m_per_rad * 2.0 * math.pi)
-            paths = self._paths[loop_id] = loop_paths(self.index, loop_id, horizon)
+        horizon = (assoc.odometry_max_distance_m * (1.0 + assoc.odometry_scale_error_max)
+                   + assoc.odometry_slack_m + assoc.odometry_slack_m_per_rad * 2.0 * math.pi)
+        paths = loop_paths(self.index, loop_id, horizon)  # memoised per database
         found = paths.to(msg.loop_id)
         if not found and not paths.complete:
             return None  # the search was cut short: unreachable is not proven
