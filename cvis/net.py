@@ -82,6 +82,11 @@ def client_settings(connect: list[str] | None = None, mode: Literal["peer", "cli
     return ZenohSettings(mode=mode, connect=connect or [DEFAULT_ROUTER_ENDPOINT])
 
 
+def zenoh_error_reason(exc: BaseException) -> str:
+    """The useful part of a ``zenoh.ZError``'s text: without the Rust source location zenoh appends (`` at ...``)."""
+    return str(exc).split(" at /")[0].split(" at ")[0].replace("[", "").replace("]", "").strip()
+
+
 def open_session_retrying(
     settings: ZenohSettings, stop: threading.Event, timeout_s: float, retry_s: float = 0.25
 ) -> zenoh.Session | None:
@@ -96,7 +101,7 @@ def open_session_retrying(
         try:
             return zenoh.open(conf)
         except zenoh.ZError as exc:
-            reason = str(exc).split(" at ")[0]
+            reason = zenoh_error_reason(exc)
             if time.monotonic() >= deadline:
                 raise ConnectionError(
                     f"cannot join the zenoh network ({', '.join(settings.connect)}) within {timeout_s:g} s: {reason}"

@@ -25,7 +25,7 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from cvis.net import DEFAULT_ROUTER_ENDPOINT, ZenohSettings, zenoh_config
+from cvis.net import DEFAULT_ROUTER_ENDPOINT, ZenohSettings, open_session_retrying
 from protocol import keys
 from protocol.calibration import CalibrationMessage
 from protocol.codec import decode_calibration, decode_position_report
@@ -40,6 +40,8 @@ ConnectOpt = Annotated[
 JsonOpt = Annotated[bool, typer.Option("--json", help="print each message as one JSON line (for piping)")]
 DurationOpt = Annotated[float | None, typer.Option("--duration", min=0.0, help="stop after this many seconds")]
 CountOpt = Annotated[int | None, typer.Option("--count", min=1, help="stop after this many messages")]
+ConnectTimeoutOpt = Annotated[float, typer.Option(
+    "--connect-timeout", min=0.0, max=3600.0, help="seconds to keep trying to reach the router before giving up")]
 
 
 @dataclass
@@ -90,6 +92,7 @@ def _run(
     duration_s: float | None,
     count: int | None,
     render: Callable[[WatchState], Table],
+    connect_timeout_s: float = 10.0,
 ) -> None:
     inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
     stop = threading.Event()
@@ -107,7 +110,11 @@ def _run(
     deadline = None if duration_s is None else time.monotonic() + duration_s
     settings = ZenohSettings(mode="client", connect=connect or [DEFAULT_ROUTER_ENDPOINT])
     console = Console(stderr=True)
-    with zenoh.open(zenoh_config(settings)) as session:
+    # the router may come up after the watcher; an unreachable one ends in ``error: cannot join ...`` (ConnectionError)
+    opened = open_session_retrying(settings, stop, connect_timeout_s)
+    if opened is None:  # interrupted while waiting for the router
+        return
+    with opened as session:
         session.declare_subscriber(selector, on_sample)
         live = None if as_json else Live(render(state), console=console, refresh_per_second=4)
         if live is not None:
@@ -153,6 +160,7 @@ def positions(
     as_json: JsonOpt = False,
     duration: DurationOpt = None,
     count: CountOpt = None,
+    connect_timeout: ConnectTimeoutOpt = 10.0,
 ) -> None:
     """Live table of the lane-level position streams (newest report per vehicle)."""
     if section is not None and vehicle is not None:
@@ -164,7 +172,7 @@ def positions(
     else:
         selector = keys.position_all_selector()
     _run(selector, decode_position_report, connect, as_json, duration, count,
-         lambda st: positions_table(st, time.time_ns()))
+         lambda st: positions_table(st, time.time_ns()), connect_timeout)
 
 
 @app.command("calibrations")
@@ -174,7 +182,8 @@ def calibrations(
     as_json: JsonOpt = False,
     duration: DurationOpt = None,
     count: CountOpt = None,
+    connect_timeout: ConnectTimeoutOpt = 10.0,
 ) -> None:
     """Live table of the calibration messages the RSUs broadcast."""
     selector = keys.calibration_section_selector(section) if section else keys.calibration_all_selector()
-    _run(selector, decode_calibration, connect, as_json, duration, count, calibrations_table)
+    _run(selector, decode_calibration, connect, as_json, duration, count, calibrations_table, connect_timeout)

@@ -62,3 +62,13 @@ def test_open_session_retrying_names_the_endpoint_when_no_router_answers() -> No
     stop = threading.Event()
     stop.set()
     assert open_session_retrying(settings, stop, timeout_s=10.0, retry_s=0.1) is None
+
+
+def test_zenoh_error_reason_drops_the_rust_source_location() -> None:
+    from cvis.net import zenoh_error_reason
+
+    with pytest.raises(zenoh.ZError) as info:  # a real zenoh error: an unresolvable listen address
+        zenoh.open(zenoh_config(ZenohSettings(mode="router", listen=["tcp/999.0.0.1:1"])))
+    reason = zenoh_error_reason(info.value)
+    assert reason and ".rs:" not in reason and "/root/" not in reason, reason
+    assert reason == zenoh_error_reason(Exception(str(info.value)))

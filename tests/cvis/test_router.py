@@ -61,3 +61,17 @@ def test_router_bad_endpoint_is_a_clear_error() -> None:
     )
     assert out.returncode == 2
     assert "error:" in out.stderr and "127.0.0.1:1" in out.stderr
+
+
+def test_router_on_a_taken_port_is_a_clear_error() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    first = _start_router(endpoint)
+    try:
+        out = subprocess.run([sys.executable, "-m", "cvis", "router", "--listen", endpoint],
+                             capture_output=True, text=True, timeout=30)
+    finally:
+        first.send_signal(signal.SIGTERM)
+        first.wait(timeout=10)
+    assert out.returncode == 2, out.stderr
+    assert f"error: cannot start the router on {endpoint}: " in out.stderr
+    assert "Address already in use" in out.stderr and "Traceback" not in out.stderr

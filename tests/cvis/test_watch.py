@@ -59,3 +59,14 @@ def test_watch_positions_json_with_section_filter(router: str) -> None:
     assert {r["vehicle_id"] for r in rows} == {"car1"}
     assert all(r["key"] == "cvis/v1/position/e_link/car1" for r in rows)
     assert "1 bad payload" in err
+
+
+def test_watch_without_a_router_is_a_clear_error_after_its_connect_timeout() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"  # nothing listens there
+    t0 = time.monotonic()
+    out = subprocess.run([sys.executable, "-m", "cvis", "watch", "calibrations", "--connect", endpoint,
+                          "--connect-timeout", "1"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert f"error: cannot join the zenoh network ({endpoint}) within 1 s" in out.stderr
+    assert "Traceback" not in out.stderr
+    assert time.monotonic() - t0 >= 1.0  # it kept trying for the timeout first (a router may start after it)
