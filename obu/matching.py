@@ -47,12 +47,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TypeVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from obu.matching_lanes import LaneSet, band_masses, lane_change
+from obu.matching_model import (
+    MatchConfig,
+    MatchResult,
+    containing_lane,
+    front_bumper_cov,
+    lane_band_mass,
+    normalised,
+    sigma_across_m,
+)
+from obu.matching_model import sigma_along_m as sigma_along_m  # re-exported (obu.tracker)
 from obu.matching_search import BoxGrid, refine, segment_boxes
 from obu.reckoning.types import ReckonedState, wrap_angle_rad
 from obu.vehicle import VehicleGeometry
@@ -62,88 +70,7 @@ from road_db.models import Connection, Lane
 
 __all__ = ["MapMatcher", "MatchConfig", "MatchResult", "front_bumper_cov", "lane_band_mass", "sigma_across_m"]
 
-_SQRT2 = math.sqrt(2.0)
 _EPS = 1e-9
-_K = TypeVar("_K", str, int)
-
-
-class MatchConfig(BaseModel):
-    """Map-matching settings (metres, seconds, radians)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    max_distance_m: float = Field(default=5.0, gt=0.0, description="farther than this from every lane: off the map")
-    section_margin_m: float = Field(default=0.5, ge=0.0, description="tolerance of s at a section's ends")
-    max_connection_offset_m: float = Field(default=4.0, gt=0.0, description="farther from every path: off the map")
-    connection_sigma_m: float = Field(default=0.75, gt=0.0, description="spread of real paths around a connection")
-    connection_heading_sigma_rad: float = Field(default=0.25, gt=0.0)
-    lane_change_rate_hz: float = Field(default=0.3, ge=0.0, description="prior rate of lane changes")
-    evidence_corr_s: float = Field(default=0.1, gt=0.0, description="correlation time of the position evidence")
-    hysteresis: float = Field(default=0.1, ge=0.0, lt=1.0, description="posterior margin to change the connection")
-    lane_hysteresis_m: float = Field(default=0.05, ge=0.0, lt=2.0, description="beyond the lane edge to change lane")
-    min_sigma_across_m: float = Field(default=0.05, gt=0.0)
-    evidence_sigma_cap_m: float = Field(default=0.3, gt=0.0, description="lane evidence uses at most this sigma")
-    hint_confidence: float = Field(default=0.95, gt=0.0, lt=1.0, description="belief in a lane set by set_hint")
-
-
-@dataclass(frozen=True, slots=True)
-class MatchResult:
-    """Where a front-bumper position lies on the map at ``t_ns`` (see the module docstring for the conventions).
-
-    ``offset_m`` is from the section's reference line (or from the connection path in an intersection), left +;
-    ``lateral_offset_m`` from the centre of ``lane_id`` (the path in an intersection). ``lane_probabilities`` are
-    the lane posteriors (connection from-lanes in an intersection). Everything but ``t_ns``, ``sigma_across_m``
-    and the flags is None when ``off_map``.
-    """
-
-    t_ns: int
-    section_id: str | None = None
-    s_m: float | None = None
-    offset_m: float | None = None
-    lane_id: str | None = None
-    lateral_offset_m: float | None = None
-    lane_confidence: float | None = None
-    lane_probabilities: tuple[tuple[str, float], ...] = ()
-    in_lane_probability: float = 0.0
-    distance_to_stop_line_m: float | None = None
-    road_heading_rad: float | None = None
-    sigma_across_m: float = 0.0
-    in_intersection: bool = False
-    connection: Connection | None = None
-    off_map: bool = False
-
-
-def front_bumper_cov(state: ReckonedState, geometry: VehicleGeometry) -> tuple[float, float, float]:
-    """``(var_x, cov_xy, var_y)`` of the front bumper centre, m^2: the rear-axle covariance moved by the lever arm
-    ``L + front overhang`` through the heading uncertainty (first order)."""
-    c = state.cov_xy_h
-    lever = geometry.wheelbase_m + geometry.front_overhang_m
-    jx, jy = -lever * math.sin(state.heading_rad), lever * math.cos(state.heading_rad)
-    # J = [[1, 0, jx], [0, 1, jy]]; J P J'
-    pxx = c[0] + 2.0 * jx * c[2] + jx * jx * c[8]
-    pxy = c[1] + jx * c[5] + jy * c[2] + jx * jy * c[8]
-    pyy = c[4] + 2.0 * jy * c[5] + jy * jy * c[8]
-    return pxx, pxy, pyy
-
-
-def sigma_across_m(cov: tuple[float, float, float], direction_rad: float) -> float:
-    """1-sigma of a 2x2 covariance ``(xx, xy, yy)`` across a direction, metres."""
-    c, s = math.cos(direction_rad), math.sin(direction_rad)
-    var = s * s * cov[0] - 2.0 * c * s * cov[1] + c * c * cov[2]
-    return math.sqrt(max(var, 0.0))
-
-
-def sigma_along_m(cov: tuple[float, float, float], direction_rad: float) -> float:
-    """1-sigma of a 2x2 covariance ``(xx, xy, yy)`` along a direction, metres."""
-    c, s = math.cos(direction_rad), math.sin(direction_rad)
-    var = c * c * cov[0] + 2.0 * c * s * cov[1] + s * s * cov[2]
-    return math.sqrt(max(var, 0.0))
-
-
-def lane_band_mass(offset_m: float, sigma_m: float, lo_m: float, hi_m: float) -> float:
-    """Probability that ``N(offset_m, sigma_m^2)`` lies in ``[lo_m, hi_m]``."""
-    k = 1.0 / (sigma_m * _SQRT2)
-    return 0.5 * (math.erf((hi_m - offset_m) * k) - math.erf((lo_m - offset_m) * k))
 
 
 @dataclass(slots=True)
@@ -373,7 +300,7 @@ class MapMatcher:
                 probs = [_EPS + tr.belief[k] for k in ls.ids]
                 if dt_s:
                     probs = lane_change(ls, probs, math.exp(-self.config.lane_change_rate_hz * dt_s))
-                return _normalised(dict(zip(ls.ids, probs, strict=True)))
+                return normalised(dict(zip(ls.ids, probs, strict=True)))
             prior = tr.belief
         elif tr.conn is not None and tr.conn.conn.to_section == section_id and tr.conn_belief:
             prior = {}
@@ -406,7 +333,7 @@ class MapMatcher:
         if dt_s:
             moved = lane_change(ls, [out[k] for k in ls.ids], math.exp(-self.config.lane_change_rate_hz * dt_s))
             out = dict(zip(ls.ids, moved, strict=True))
-        return _normalised(out)
+        return normalised(out)
 
     def _weight(self, dt_s: float | None, had_prior: bool) -> float:
         if dt_s is None or not had_prior:
@@ -428,12 +355,12 @@ class MapMatcher:
         in_lane = sum(honest.values())
         prior = self._prior_for(section_id, ls, dt_s)
         w = self._weight(dt_s, prior is not None)
-        post = _normalised({k: (1.0 if prior is None else prior[k]) * max(e, _EPS) ** w for k, e in evidence.items()})
+        post = normalised({k: (1.0 if prior is None else prior[k]) * max(e, _EPS) ** w for k, e in evidence.items()})
         prev = self._track.reported_lane if self._track.section_id == section_id and self._track.conn is None else None
         if prev is None and prior is not None and self._track.conn is not None:
             prev = max(prior, key=prior.__getitem__)
         best = max(post, key=post.__getitem__)
-        lane_id = _containing(bands, offset_m)
+        lane_id = containing_lane(bands, offset_m)
         if prev in bands and lane_id != prev:
             lo, hi = bands[prev]
             if lo - cfg.lane_hysteresis_m <= offset_m <= hi + cfg.lane_hysteresis_m:
@@ -483,7 +410,7 @@ class MapMatcher:
             prior = None
         w = self._weight(dt_s, prior is not None)
         top = max(f[3] for f in fits.values())
-        post = _normalised({k: (1.0 if prior is None else prior[k]) * math.exp(w * (f[3] - top))
+        post = normalised({k: (1.0 if prior is None else prior[k]) * math.exp(w * (f[3] - top))
                             for k, f in fits.items()})
         best_key = max(post, key=post.__getitem__)
         cur = None if tr.conn is None else id(tr.conn.conn)
@@ -517,21 +444,3 @@ class MapMatcher:
             in_intersection=True,
             connection=conn,
         )
-
-
-def _containing(bands: dict[str, tuple[float, float]], offset_m: float) -> str:
-    """The lane whose band ``(lo, hi)`` contains the offset, else the one whose band is nearest."""
-    best, best_d = "", math.inf
-    for lane_id, (lo, hi) in bands.items():
-        d = max(lo - offset_m, offset_m - hi, 0.0)
-        if d < best_d:
-            best, best_d = lane_id, d
-    return best
-
-
-def _normalised(weights: dict[_K, float]) -> dict[_K, float]:
-    total = sum(weights.values())
-    if total <= 0.0:
-        n = len(weights)
-        return {k: 1.0 / n for k in weights}
-    return {k: v / total for k, v in weights.items()}
