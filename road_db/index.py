@@ -1,4 +1,4 @@
-"""The immutable, indexed road database and all its queries (pure: no I/O, no clocks).
+"""The immutable, indexed road database and its queries (pure: no I/O, no clocks).
 
 Frames and units: the database's local metric frame (x east, y north, metres; headings in radians counter-clockwise
 from +x). Along a section, ``s_m`` is the arc length of its reference line from its first point and ``offset_m`` the
@@ -7,6 +7,10 @@ signed lateral distance from it, positive to the left. Positions follow the cont
 
 Lane bands: lane ``l`` covers offsets ``[centre_offset_m - width_m/2, centre_offset_m + width_m/2]`` wherever
 ``start_s_m <= s <= end_s_m`` (``end_s_m`` None = the section's end; the merge taper is still part of the lane).
+
+This module holds :class:`RoadIndex` with its look-ups, lane, geometry and connectivity queries (downstream loops);
+the point projection behind :meth:`RoadIndex.project` is in :mod:`road_db.projection` and the per-section records in
+:mod:`road_db.section_entry` (their public names are re-exported here).
 
 Build with :meth:`RoadIndex.build`; a database with structural problems (duplicate or dangling IDs, degenerate
 centrelines, see :data:`road_db.validate.STRUCTURAL_CODES`) is refused with a :class:`RoadDbError`; geometric quality
@@ -24,20 +28,27 @@ from types import MappingProxyType
 import numpy as np
 
 from road_db.errors import RoadDbError
-from road_db.geometry import FloatArray, Polyline, local_to_geodetic
+from road_db.geometry import Polyline, local_to_geodetic
 from road_db.models import Connection, Intersection, Lane, Loop, RoadDatabase, Rsu, Section, SignalPlan
+from road_db.projection import HEADING_PENALTY_M, Projection, Projector
+from road_db.section_entry import S_TOL_M, Band, SectionEntry, bands_at, lane_in
 
-#: Lateral/longitudinal tolerance when deciding whether ``s`` lies inside a lane's range or a section, metres.
-S_TOL_M = 1e-6
+__all__ = [
+    "DOWNSTREAM_MAX_DEPTH",
+    "HEADING_PENALTY_M",
+    "SAME_ROW_M",
+    "S_TOL_M",
+    "DownstreamLoop",
+    "Pose",
+    "Projection",
+    "RoadIndex",
+    "is_green",
+]
+
 #: A loop at most this far downstream of the source loop's entry edge is in the same row (not downstream), metres.
 SAME_ROW_M = 0.01
 #: Default search depth of :meth:`RoadIndex.downstream_loops`: sections entered through connections.
 DOWNSTREAM_MAX_DEPTH = 4
-#: Heading penalty of :meth:`RoadIndex.project`: ``HEADING_PENALTY_M * (1 - cos Δheading) / 2`` metres.
-HEADING_PENALTY_M = 5.0
-_GRID_CELL_M = 20.0
-_GRID_NEAR_M = 5.0
-_BOUND_SLACK_M = 1e-6  # rounding allowance of _best's cost lower bound (metres; the rounding is ~1e-12)
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,21 +61,6 @@ class Pose:
 
 
 @dataclass(frozen=True, slots=True)
-class Projection:
-    """A point projected onto a section: ``s_m`` along it, ``offset_m`` from the reference line (left +).
-
-    ``lane_id`` is the lane whose band contains the offset at ``s_m`` (None if off the lanes, e.g. inside an
-    intersection or on the shoulder); ``distance_m`` is the distance from the point to the reference line point.
-    """
-
-    section_id: str
-    s_m: float
-    offset_m: float
-    lane_id: str | None
-    distance_m: float
-
-
-@dataclass(frozen=True, slots=True)
 class DownstreamLoop:
     """A calibration point downstream of another, ``distance_m`` along the road from the source loop's entry edge."""
 
@@ -72,27 +68,6 @@ class DownstreamLoop:
     section_id: str
     lane_id: str
     distance_m: float
-
-
-@dataclass(frozen=True, slots=True)
-class _Band:
-    lane: Lane
-    lo_m: float
-    hi_m: float
-    start_s_m: float
-    end_s_m: float
-
-
-@dataclass(frozen=True, slots=True)
-class _SectionEntry:
-    section: Section
-    line: Polyline
-    bands: tuple[_Band, ...]  # index order (rightmost first)
-    loops: tuple[Loop, ...]  # sorted by s_m
-    successors: tuple[Connection, ...]
-    extent_m: float  # max |offset| of any lane edge
-    seg0: int  # first global segment index
-    seg1: int  # one past the last
 
 
 def is_green(plan: SignalPlan, group: str, t_s: float) -> bool:
@@ -118,7 +93,7 @@ class RoadIndex:
     """The road database, indexed for fast pure queries. Immutable; build with :meth:`RoadIndex.build`."""
 
     db: RoadDatabase
-    _sections: Mapping[str, _SectionEntry]
+    _sections: Mapping[str, SectionEntry]
     _lanes: Mapping[str, tuple[Lane, str]]
     _loops: Mapping[str, Loop]
     _rsus: Mapping[str, Rsu]
@@ -126,16 +101,7 @@ class RoadIndex:
     _conn_from_lane: Mapping[str, tuple[Connection, ...]]
     _conn_intersection: Mapping[int, str]
     _section_order: tuple[str, ...]
-    # global segment arrays: start point, unit direction, clamp range of the along-segment coordinate, start s
-    _seg_a: FloatArray
-    _seg_u: FloatArray
-    _seg_lo: FloatArray
-    _seg_hi: FloatArray
-    _seg_s: FloatArray
-    _seg_sec: np.ndarray
-    _grid_origin: tuple[float, float]
-    _grid: Mapping[tuple[int, int], np.ndarray]
-    _sec_extent: FloatArray  # per section (database order): extent_m
+    _projector: Projector  # the segments of every section and their grid, for project
     # interned results of lane_set_at: (section id, bit mask of its bands present) -> lanes (filled on demand)
     _lane_sets: dict[tuple[str, int], tuple[Lane, ...]] = field(default_factory=dict)
 
@@ -162,49 +128,24 @@ class RoadIndex:
                 from_lane.setdefault(conn.from_lane, []).append(conn)
                 conn_inter[id(conn)] = inter.id
 
-        entries: dict[str, _SectionEntry] = {}
+        entries: dict[str, SectionEntry] = {}
         lanes: dict[str, tuple[Lane, str]] = {}
-        seg_a, seg_u, seg_lo, seg_hi, seg_s, seg_sec, seg_len = [], [], [], [], [], [], []
-        n_seg = 0
-        for k, sec in enumerate(db.sections):
+        for sec in db.sections:
             line = Polyline(sec.centreline)
             bands = tuple(
-                _Band(lane, lane.centre_offset_m - lane.width_m / 2, lane.centre_offset_m + lane.width_m / 2,
-                      lane.start_s_m, line.length_m if lane.end_s_m is None else lane.end_s_m)
+                Band(lane, lane.centre_offset_m - lane.width_m / 2, lane.centre_offset_m + lane.width_m / 2,
+                     lane.start_s_m, line.length_m if lane.end_s_m is None else lane.end_s_m)
                 for lane in sorted(sec.lanes, key=lambda la: la.index)
             )
             for lane in sec.lanes:
                 lanes[lane.id] = (lane, sec.id)
-            pts = line.points
-            m = len(pts) - 1
-            d = np.diff(pts, axis=0)
-            ln = np.hypot(d[:, 0], d[:, 1])
-            lo = np.zeros(m)
-            hi = ln.copy()
-            lo[0], hi[-1] = -np.inf, np.inf
-            seg_a.append(pts[:-1])
-            seg_u.append(d / ln[:, None])
-            seg_lo.append(lo)
-            seg_hi.append(hi)
-            seg_s.append(line.s_vertices_m[:-1])
-            seg_sec.append(np.full(m, k))
-            seg_len.append(ln)
-            entries[sec.id] = _SectionEntry(
+            entries[sec.id] = SectionEntry(
                 section=sec, line=line, bands=bands,
                 loops=tuple(sorted(loops_by_section[sec.id], key=lambda lp: (lp.s_m, lp.lane_id))),
                 successors=tuple(succ[sec.id]),
                 extent_m=max(max(abs(b.lo_m), abs(b.hi_m)) for b in bands),
-                seg0=n_seg, seg1=n_seg + m,
             )
-            n_seg += m
-        a = np.concatenate(seg_a)
-        u = np.concatenate(seg_u)
-        sec_of = np.concatenate(seg_sec)
         order = tuple(s.id for s in db.sections)
-        origin, grid = cls._build_grid(a, u, np.concatenate(seg_len), sec_of, [entries[i] for i in order])
-        lo_all, hi_all, s_all = np.concatenate(seg_lo), np.concatenate(seg_hi), np.concatenate(seg_s)
-        for arr in (a, u, sec_of, lo_all, hi_all, s_all):
-            arr.setflags(write=False)
         return cls(
             db=db,
             _sections=MappingProxyType(entries),
@@ -215,44 +156,15 @@ class RoadIndex:
             _conn_from_lane=MappingProxyType({k: tuple(v) for k, v in from_lane.items()}),
             _conn_intersection=MappingProxyType(conn_inter),
             _section_order=order,
-            _seg_a=a, _seg_u=u, _seg_lo=lo_all, _seg_hi=hi_all, _seg_s=s_all, _seg_sec=sec_of,
-            _grid_origin=origin, _grid=MappingProxyType(grid),
-            _sec_extent=np.array([entries[i].extent_m for i in order], dtype=np.float64),
+            _projector=Projector.build([entries[i] for i in order]),
         )
-
-    @staticmethod
-    def _build_grid(a: FloatArray, u: FloatArray, seg_len: FloatArray, sec_of: np.ndarray,
-                    entries: list[_SectionEntry]) -> tuple[tuple[float, float], dict[tuple[int, int], np.ndarray]]:
-        """Uniform grid: cell -> global indices of segments within ``extent + _GRID_NEAR_M`` of the cell."""
-        b = a + u * seg_len[:, None]
-        # A point within _GRID_NEAR_M of a section's lanes (overshoot beyond its ends included) is within
-        # extent + _GRID_NEAR_M of the segment it projects onto: buffer each segment's box by that much.
-        buf = np.array([entries[k].extent_m for k in sec_of]) + _GRID_NEAR_M
-        lo = np.minimum(a, b) - buf[:, None]
-        hi = np.maximum(a, b) + buf[:, None]
-        origin = (float(lo[:, 0].min()), float(lo[:, 1].min()))
-        cells: dict[tuple[int, int], list[int]] = {}
-        ix0 = np.floor((lo[:, 0] - origin[0]) / _GRID_CELL_M).astype(int)
-        iy0 = np.floor((lo[:, 1] - origin[1]) / _GRID_CELL_M).astype(int)
-        ix1 = np.floor((hi[:, 0] - origin[0]) / _GRID_CELL_M).astype(int)
-        iy1 = np.floor((hi[:, 1] - origin[1]) / _GRID_CELL_M).astype(int)
-        for g in range(len(a)):
-            for ix in range(ix0[g], ix1[g] + 1):
-                for iy in range(iy0[g], iy1[g] + 1):
-                    cells.setdefault((ix, iy), []).append(g)
-        grid = {}
-        for key, idx in cells.items():
-            arr = np.array(sorted(idx), dtype=np.intp)
-            arr.setflags(write=False)
-            grid[key] = arr
-        return origin, grid
 
     def __repr__(self) -> str:
         return (f"RoadIndex({self.db.name!r}: {len(self._sections)} sections, {len(self._lanes)} lanes, "
                 f"{len(self._loops)} loops)")
 
     # -- look-ups ------------------------------------------------------------------------------------------------
-    def _entry(self, section_id: str) -> _SectionEntry:
+    def _entry(self, section_id: str) -> SectionEntry:
         try:
             return self._sections[section_id]
         except KeyError:
@@ -340,21 +252,16 @@ class RoadIndex:
         return None if origin is None else local_to_geodetic(x_m, y_m, origin)
 
     # -- lanes ---------------------------------------------------------------------------------------------------
-    def _bands_at(self, entry: _SectionEntry, s_m: float) -> list[_Band]:
-        if s_m < -S_TOL_M or s_m > entry.line.length_m + S_TOL_M:
-            return []
-        return [b for b in entry.bands if b.start_s_m - S_TOL_M <= s_m <= b.end_s_m + S_TOL_M]
-
     def lanes_at(self, section_id: str, s_m: float) -> list[Lane]:
         """Lanes that exist at ``s_m`` (``start_s_m <= s <= end``), in index order; empty outside the section."""
-        return [b.lane for b in self._bands_at(self._entry(section_id), s_m)]
+        return [b.lane for b in bands_at(self._entry(section_id), s_m)]
 
     def lane_set_at(self, section_id: str, s_m: float) -> tuple[Lane, ...]:
         """:meth:`lanes_at` as a tuple, the same object each time for the same lanes of a section (a caller can key
         what it derives from the lanes on it, holding on to the tuple)."""
         entry = self._entry(section_id)
         mask = 0
-        if not (s_m < -S_TOL_M or s_m > entry.line.length_m + S_TOL_M):  # the tests of _bands_at
+        if not (s_m < -S_TOL_M or s_m > entry.line.length_m + S_TOL_M):  # the tests of bands_at
             bit = 1
             for b in entry.bands:
                 if b.start_s_m - S_TOL_M <= s_m <= b.end_s_m + S_TOL_M:
@@ -368,13 +275,7 @@ class RoadIndex:
 
     def lane_at(self, section_id: str, s_m: float, offset_m: float) -> Lane | None:
         """The lane whose band contains ``offset_m`` at ``s_m`` (on a shared edge the lower index wins), or None."""
-        return self._lane_in(self._entry(section_id), s_m, offset_m)
-
-    def _lane_in(self, entry: _SectionEntry, s_m: float, offset_m: float) -> Lane | None:
-        for b in self._bands_at(entry, s_m):
-            if b.lo_m - S_TOL_M <= offset_m <= b.hi_m + S_TOL_M:
-                return b.lane
-        return None
+        return lane_in(self._entry(section_id), s_m, offset_m)
 
     def distance_to_stop_line_m(self, section_id: str, s_m: float) -> float | None:
         """``stop_line_s_m - s_m`` (negative once past it), or None when the section has no stop line."""
@@ -386,16 +287,6 @@ class RoadIndex:
         """Project ``(N, 2)`` points onto one section: ``(s_m, offset_m)`` arrays (vectorised, exact inverse of
         :meth:`pose_at`; ``s`` may fall outside ``[0, length]`` beyond the ends)."""
         return self._entry(section_id).line.project(np.asarray(xy_m, dtype=np.float64))
-
-    def _cost(self, entry: _SectionEntry, s_m: float, offset_m: float) -> float:
-        """Distance (metres) from a point at ``(s, offset)`` to the section's drivable lanes."""
-        length = entry.line.length_m
-        over = -s_m if s_m < 0.0 else (s_m - length if s_m > length else 0.0)
-        s_c = min(max(s_m, 0.0), length)
-        bands = [b for b in entry.bands if b.start_s_m - S_TOL_M <= s_c <= b.end_s_m + S_TOL_M] or entry.bands
-        lateral = min(0.0 if b.lo_m <= offset_m <= b.hi_m else min(abs(offset_m - b.lo_m), abs(offset_m - b.hi_m))
-                      for b in bands)
-        return math.hypot(over, lateral)
 
     def project(self, x_m: float, y_m: float, heading_rad: float | None = None,
                 section_ids: Iterable[str] | None = None, *, max_distance_m: float = 30.0) -> Projection | None:
@@ -410,112 +301,8 @@ class RoadIndex:
             ids = list(section_ids)
             for sid in ids:
                 self._entry(sid)
-            return self._project_over(x_m, y_m, heading_rad, self._segments_of(ids), max_distance_m)
-        cell = (math.floor((x_m - self._grid_origin[0]) / _GRID_CELL_M),
-                math.floor((y_m - self._grid_origin[1]) / _GRID_CELL_M))
-        idx = self._grid.get(cell)
-        if idx is not None:
-            found = self._best(x_m, y_m, heading_rad, idx)
-            if found is not None and found[0] <= _GRID_NEAR_M:
-                return self._finish(x_m, y_m, found, max_distance_m)
-        return self._project_over(x_m, y_m, heading_rad, np.arange(len(self._seg_a)), max_distance_m)
-
-    def _segments_of(self, ids: list[str]) -> np.ndarray:
-        parts = [np.arange(self._sections[i].seg0, self._sections[i].seg1) for i in ids]
-        return np.concatenate(parts) if parts else np.zeros(0, dtype=np.intp)
-
-    def _project_over(self, x_m: float, y_m: float, heading_rad: float | None, idx: np.ndarray,
-                      max_distance_m: float) -> Projection | None:
-        found = self._best(x_m, y_m, heading_rad, idx)
-        return None if found is None else self._finish(x_m, y_m, found, max_distance_m)
-
-    def _best(self, x_m: float, y_m: float, heading_rad: float | None,
-              idx: np.ndarray) -> tuple[float, float, _SectionEntry, float] | None:
-        """Best candidate among segments ``idx`` (sorted by section): ``(cost, geometric cost, entry, s guess)``.
-
-        Each section's candidate is its nearest segment; the first section (in ``idx`` order) of least cost wins.
-        Sections are scored in the order of a lower bound of their cost, ``|offset| - extent_m`` (the point is at
-        least that far from the lanes), and those whose bound exceeds the best cost found are skipped: the same
-        winner as scoring them all (:meth:`_best_exhaustive`), without scoring the far ones.
-        """
-        if len(idx) == 0:
-            return None
-        near = self._nearest(x_m, y_m, idx)
-        u, rx, ry, d2, sec = near[1], near[2], near[3], near[5], near[6]
-        bounds = np.flatnonzero(np.diff(sec)) + 1
-        starts = np.concatenate(([0], bounds))
-        finite = math.isfinite(x_m) and math.isfinite(y_m) and (heading_rad is None or math.isfinite(heading_rad))
-        if not finite or not np.all(np.isfinite(d2)):
-            return self._best_exhaustive(x_m, y_m, heading_rad, idx)
-        # each section's first nearest segment (np.argmin per group)
-        mins = np.minimum.reduceat(d2, starts)
-        hit = np.flatnonzero(d2 == np.repeat(mins, np.diff(np.append(starts, len(idx)))))
-        first = hit[np.concatenate(([True], sec[hit[1:]] != sec[hit[:-1]]))]
-        off = u[first, 0] * ry[first] - u[first, 1] * rx[first]
-        lower = np.abs(off) - self._sec_extent[sec[first]]
-        best_cost = math.inf
-        scored: list[tuple[int, tuple[float, float, _SectionEntry, float]]] = []
-        for g in np.argsort(lower, kind="stable").tolist():
-            if lower[g] > best_cost + _BOUND_SLACK_M:
-                break
-            cand = self._score(heading_rad, idx, near, int(first[g]))
-            scored.append((g, cand))
-            best_cost = min(best_cost, cand[0])
-        return min((item for item in scored if item[1][0] == best_cost), key=lambda item: item[0])[1]
-
-    def _nearest(self, x_m: float, y_m: float, idx: np.ndarray) -> tuple[FloatArray, ...]:
-        """Per segment of ``idx``: ``(a, u, rx, ry, t, d2, section index)``, start point, direction, the point
-        relative to the start, its clamped along-segment coordinate and squared distance to the segment."""
-        a = self._seg_a[idx]
-        u = self._seg_u[idx]
-        rx = x_m - a[:, 0]
-        ry = y_m - a[:, 1]
-        t = np.clip(rx * u[:, 0] + ry * u[:, 1], self._seg_lo[idx], self._seg_hi[idx])
-        dx = rx - t * u[:, 0]
-        dy = ry - t * u[:, 1]
-        return a, u, rx, ry, t, dx * dx + dy * dy, self._seg_sec[idx]
-
-    def _score(self, heading_rad: float | None, idx: np.ndarray, near: tuple[FloatArray, ...],
-               k: int) -> tuple[float, float, _SectionEntry, float]:
-        """``(cost, geometric cost, entry, s guess)`` of the candidate segment ``idx[k]`` (``near``: _nearest's)."""
-        _, u, rx, ry, t, _, sec = near
-        entry = self._sections[self._section_order[int(sec[k])]]
-        s_guess = float(self._seg_s[idx[k]] + t[k])
-        offset = float(u[k, 0] * ry[k] - u[k, 1] * rx[k])
-        geo = self._cost(entry, s_guess, offset)
-        cost = geo
-        if heading_rad is not None:
-            road = entry.line.heading_at(min(max(s_guess, 0.0), entry.line.length_m))
-            cost += HEADING_PENALTY_M * 0.5 * (1.0 - math.cos(heading_rad - road))
-        return cost, geo, entry, s_guess
-
-    def _best_exhaustive(self, x_m: float, y_m: float, heading_rad: float | None,
-                         idx: np.ndarray) -> tuple[float, float, _SectionEntry, float] | None:
-        """:meth:`_best` scoring every section (the reference; used for non-finite input)."""
-        if len(idx) == 0:
-            return None
-        near = self._nearest(x_m, y_m, idx)
-        d2, sec = near[5], near[6]
-        bounds = np.flatnonzero(np.diff(sec)) + 1
-        starts = [0, *bounds.tolist()]
-        ends = [*bounds.tolist(), len(idx)]
-        best: tuple[float, float, _SectionEntry, float] | None = None
-        for g0, g1 in zip(starts, ends, strict=True):
-            cand = self._score(heading_rad, idx, near, g0 + int(np.argmin(d2[g0:g1])))
-            if best is None or cand[0] < best[0]:
-                best = cand
-        return best
-
-    def _finish(self, x_m: float, y_m: float, found: tuple[float, float, _SectionEntry, float],
-                max_distance_m: float) -> Projection | None:
-        _, geo, entry, s_guess = found
-        if geo > max_distance_m:
-            return None
-        s_m, offset_m = entry.line.refine(x_m, y_m, s_guess)
-        px, py = entry.line.point_at(s_m)
-        lane = self._lane_in(entry, s_m, offset_m)
-        return Projection(entry.section.id, s_m, offset_m, None if lane is None else lane.id,
-                          math.hypot(x_m - px, y_m - py))
+            return self._projector.project_on(x_m, y_m, heading_rad, ids, max_distance_m)
+        return self._projector.project(x_m, y_m, heading_rad, max_distance_m)
 
     # -- connectivity --------------------------------------------------------------------------------------------
     def successors(self, section_id: str) -> list[Connection]:

@@ -262,8 +262,9 @@ def test_lane_set_at_is_lanes_at_interned(corridor: RoadIndex) -> None:
 
 @pytest.mark.parametrize("which", ["corridor", "ring"])
 def test_pruned_best_section_is_the_exhaustive_one(corridor: RoadIndex, which: str) -> None:
-    """_best skips the sections that cannot win by a lower bound of their cost: the same winner (same object, same
-    floats) as scoring every section, on the grid cells' candidates and on all segments, with and without heading."""
+    """Projector.best skips the sections that cannot win by a lower bound of their cost: the same winner (same object,
+    same floats) as scoring every section, on the grid cells' candidates and on all segments, with and without
+    heading."""
     from pathlib import Path
 
     from road_db import default_db_path
@@ -272,7 +273,8 @@ def test_pruned_best_section_is_the_exhaustive_one(corridor: RoadIndex, which: s
     index = corridor if which == "corridor" else RoadIndex.build(
         load_road_db(Path(default_db_path()).with_name("ring.json")))
     rng = np.random.default_rng(3)
-    a = index._seg_a
+    proj = index._projector
+    a = proj.seg_a
     lo, hi = a.min(axis=0) - 50.0, a.max(axis=0) + 50.0
     every = np.arange(len(a))
     compared = 0
@@ -282,11 +284,11 @@ def test_pruned_best_section_is_the_exhaustive_one(corridor: RoadIndex, which: s
         else:
             x, y = rng.uniform(lo, hi).tolist()
         heading = None if i % 3 == 0 else float(rng.uniform(-math.pi, math.pi))
-        cell = (math.floor((x - index._grid_origin[0]) / 20.0), math.floor((y - index._grid_origin[1]) / 20.0))
-        for idx in (every, index._grid.get(cell)):
+        cell = (math.floor((x - proj.grid_origin[0]) / 20.0), math.floor((y - proj.grid_origin[1]) / 20.0))
+        for idx in (every, proj.grid.get(cell)):
             if idx is None:
                 continue
-            fast, ref = index._best(x, y, heading, idx), index._best_exhaustive(x, y, heading, idx)
+            fast, ref = proj.best(x, y, heading, idx), proj.best_exhaustive(x, y, heading, idx)
             assert fast is not None and ref is not None
             assert fast[2] is ref[2] and repr((fast[0], fast[1], fast[3])) == repr((ref[0], ref[1], ref[3]))
             compared += 1
