@@ -42,6 +42,8 @@ from typing import Any, Protocol
 import can
 from can.io.canutils import CanutilsLogReader
 
+from obu.can.source import open_log_reader
+
 __all__ = ["CanLogFeed", "FeedError", "FeedHub", "FeedOpener", "HubFeed", "LogFeed", "first_frame_t_ns",
            "iter_log_frames", "log_offset_ns", "open_log_feed", "sim_run_t0_ns"]
 
@@ -163,7 +165,7 @@ def iter_log_frames(path: str | Path, *, wanted_ids: frozenset[int] | None = Non
                     continue
                 yield t_ns, msg
         return
-    with can.LogReader(path) as reader:
+    with open_log_reader(path) as reader:
         for msg in reader:
             if wanted_ids is not None and not msg.is_error_frame and msg.arbitration_id not in wanted_ids:
                 if skipped is not None:

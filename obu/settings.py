@@ -27,6 +27,7 @@ from pydantic_settings import SettingsConfigDict
 from cvis.net import ZenohSettings
 from cvis.settings_files import SettingsError, TomlLayeredSettings, load_layered
 from obu.association import AcquireMode, AssociationConfig
+from obu.can.source import log_format_problem
 from obu.profile import BUILTIN_PROFILES, ProfileError, VehicleProfile, find_profile
 from obu.tracker import Method, Tracker, TrackerConfig
 from obu.vehicle import VehicleGeometry
@@ -329,6 +330,8 @@ def load_resources(settings: ObuSettings, where: str = "settings") -> tuple[Road
     log_file = settings.can.log_file
     if log_file is not None and not log_file.is_file():
         raise fail("can.log_file", f"no such file {log_file}")
+    if log_file is not None and (problem := log_format_problem(log_file)) is not None:
+        raise fail("can.log_file", f"{log_file}: {problem}")
     can_rate_hz = profile.messages[profile.trigger_message].rate_hz
     if settings.report_rate_hz > can_rate_hz + 1e-9:
         raise fail("report_rate_hz", f"{settings.report_rate_hz:g} Hz is above the CAN sample rate of profile "

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import can
+from can.io.generic import MessageReader
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from obu.can.decoder import FrameDecoder
@@ -87,6 +88,31 @@ def open_bus(settings: CanSettings, can_filters: list[dict[str, Any]] | None = N
     return can.Bus(**kwargs)
 
 
+
+def log_format_problem(path: Path) -> str | None:
+    """Why python-can would not read ``path`` as a CAN log (it picks the reader by the file name's suffix, also under
+    ``.gz``: ``car.asc.gz``), or None when its name is one of the formats it reads."""
+    from can.io.player import MESSAGE_READERS
+
+    suffixes = [x.lower() for x in path.suffixes]
+    if suffixes and suffixes[-1] == ".gz":
+        suffixes = suffixes[:-1]
+    if suffixes and suffixes[-1] in MESSAGE_READERS:
+        return None
+    name = "".join(path.suffixes) or "no suffix"
+    known = ", ".join(sorted(MESSAGE_READERS))
+    return f"{name} is not a log format python-can reads (it goes by the file name: {known})"
+
+
+def open_log_reader(path: Path, **kwargs: Any) -> MessageReader:
+    """``can.LogReader(path)``, with a file whose name python-can does not know as a log format reported as a
+    ``ValueError`` naming the file and the suffixes it reads (:func:`log_format_problem`)."""
+    problem = log_format_problem(path)
+    if problem is not None:
+        raise ValueError(f"CAN log {path}: {problem}")
+    return can.LogReader(path, **kwargs)
+
+
 def iter_log_messages(
     path: str | Path,
     *,
@@ -107,7 +133,7 @@ def iter_log_messages(
     start_ts = 0.0
     # ASC files store times relative to a header date: ask for absolute ones (their start is exact to the ms)
     kwargs = {"relative_timestamp": False} if path.name.lower().endswith((".asc", ".asc.gz")) else {}
-    with can.LogReader(path, **kwargs) as reader:
+    with open_log_reader(path, **kwargs) as reader:
         for msg in reader:
             if realtime:
                 if start_clock is None:

@@ -3,6 +3,7 @@ time with an injected clock."""
 
 from __future__ import annotations
 
+import re
 import uuid
 from pathlib import Path
 
@@ -143,6 +144,15 @@ def test_fast_replay_never_sleeps(tmp_path: Path) -> None:
 def test_missing_log(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match=r"nope\.log: no such file"):
         list(iter_log_messages(tmp_path / "nope.log"))
+
+
+@pytest.mark.parametrize("name", ["frames.txt", "frames"])
+def test_a_file_of_no_known_log_format_is_named(tmp_path: Path, name: str) -> None:
+    path = tmp_path / name
+    path.write_text("not a log\n", encoding="utf-8")
+    with pytest.raises(ValueError, match=rf"CAN log {re.escape(str(path))}: .* not a log format python-can reads "
+                                         r"\(it goes by the file name: .*\.asc, .*\.log"):
+        list(iter_log_messages(path))
 
 
 def test_can_settings_validation(tmp_path: Path) -> None:

@@ -351,6 +351,17 @@ def test_invalid_settings_exit_2_naming_file_and_field(tmp_path: Path, capsys: p
     assert expect in err, err
 
 
+def test_a_can_log_of_no_known_format_is_refused_at_start(tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "frames.txt").write_text("not a log\n")
+    config = tmp_path / "obu.toml"
+    config.write_text('vehicle_id = "car0"\n[can]\nlog_file = "frames.txt"\n')
+    assert cvis_main(["obu", "run", "--config", str(config)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {config}: can.log_file: {tmp_path / 'frames.txt'}: .txt is not a log format "
+                          "python-can reads"), err
+
+
 def test_environment_errors_name_the_variable(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                               monkeypatch: pytest.MonkeyPatch) -> None:
     config = tmp_path / "obu.toml"

@@ -196,3 +196,12 @@ def test_replay_of_a_simulated_drive_through_the_rsu_replay(tmp_path: Path) -> N
         assert r.x_m is not None and r.y_m is not None
         assert math.hypot(r.x_m - fx, r.y_m - fy) < 0.5
         assert r.lane_id == str(truth["lane_id"][i])
+
+
+def test_replay_of_a_file_python_can_cannot_read_names_it(inputs: dict[str, Path]) -> None:
+    not_a_log = inputs["dir"] / "frames.txt"
+    not_a_log.write_text("hello\n", encoding="utf-8")
+    proc = _obu("replay", "--profile", "cvis_sim_car", "--can", str(not_a_log), "--out", str(inputs["dir"] / "x.jsonl"))
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith(f"error: CAN log {not_a_log}: .txt is not a log format python-can reads")
+    assert ".blf" in proc.stderr and "Traceback" not in proc.stderr
