@@ -295,8 +295,13 @@ class RoadIndex:
         Each candidate section scores the point's distance to its drivable lanes (0 inside a lane band, counting the
         overshoot beyond its ends), plus, when ``heading_rad`` is given, ``HEADING_PENALTY_M * (1 - cos Δ) / 2`` for
         the difference to the road direction (so heading separates the two directions of a road that share a
-        reference line). Returns None when no section's lanes are within ``max_distance_m``.
+        reference line). Returns None when no section's lanes are within ``max_distance_m``, and for a point that is
+        not finite (a non-finite heading counts as no heading).
         """
+        if not (math.isfinite(x_m) and math.isfinite(y_m)):
+            return None
+        if heading_rad is not None and not math.isfinite(heading_rad):
+            heading_rad = None
         if section_ids is not None:
             ids = list(section_ids)
             for sid in ids:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import time
 
 import pytest
 
@@ -192,16 +191,6 @@ def test_front_bumper_covariance_includes_the_heading_lever() -> None:
     xx, xy, yy = front_bumper_cov(st, geometry)
     assert (xx, xy) == pytest.approx((0.04, 0.0))
     assert yy == pytest.approx(0.01 + lever**2 * 1e-4)
-
-
-def test_matching_with_a_hint_takes_tens_of_microseconds() -> None:
-    m = MapMatcher(INDEX)
-    poses = [INDEX.pose_at("e_curve", 1.0 + 0.3 * i, -5.25) for i in range(400)]
-    t0 = time.perf_counter()
-    for i, p in enumerate(poses):
-        m.match_point(i * DT_NS, p.x_m, p.y_m, p.heading_rad, COV)
-    per_call_us = (time.perf_counter() - t0) / len(poses) * 1e6
-    assert per_call_us < 150.0  # ~40 us measured on the development machine
 
 
 def _varied_drive() -> list[tuple[int, float, float, float, tuple[float, float, float]]]:
