@@ -86,6 +86,10 @@ class LoadSystem(System):
             out[name] = WorkerProcess(spec, self._ctx)
         return out
 
+    def obus_running_text(self) -> str:
+        n = sum(len(v) for v in self.worker_vehicles.values())
+        return f"{n} OBUs in {len(self.obus)} worker process{'es' if len(self.obus) != 1 else ''}"
+
     def stats_path(self, worker: str) -> Path:
         """Where a worker writes its loop statistics at the end (:mod:`cvis.loadtest_worker`)."""
         return self.log_dir / f"{worker}.stats.json"

@@ -65,10 +65,15 @@ def report_table(report: dict[str, Any]) -> Table:
     t.add_row("crossings correct / missed / wrong / ambiguous",
               f"{assoc['correct']} / {assoc['missed']} / {assoc['wrong']} / {assoc['ambiguous']} "
               f"(of {assoc['crossings']}, missed {_f(assoc['missed_pct'], ' %', 1)})")
-    for key, label in (("actuation_to_collector", "latency actuation -> collector"),
+    for key, label in (("actuation_to_obu", "latency actuation -> OBUs (every OBU that heard it)"),
+                       ("actuation_to_collector", "latency actuation -> collector"),
+                       ("actuation_to_rsu_put", "  of which actuation -> RSU's put"),
+                       ("rsu_put_to_collector", "  and RSU's put -> collector"),
                        ("actuation_to_fix_report", "latency actuation -> fix in a report"),
                        ("report_to_collector", "latency report -> collector")):
-        s = lat[key]
+        s = lat.get(key)
+        if s is None:  # a report written before the split was measured
+            continue
         t.add_row(f"{label} p50/p95/p99/max ms",
                   " / ".join(_f(s[k], "", 1) for k in ("p50", "p95", "p99", "max")))
     for status, row in report["accuracy"].items():
@@ -98,7 +103,7 @@ def sweep_table(sweep: dict[str, Any]) -> Table:
     """The terminal summary of a sweep (:func:`cvis.loadtest_sweep.run_sweep`)."""
     t = Table(title=f"cvis loadtest --sweep: largest N that held real time: {sweep['largest_real_time'] or 'none'}")
     for col in ("N", "OBUs", "workers", "RTF", "lag p99 ms", "late %", "CPU ms/s/OBU", "cores", "lost", "wrong",
-                "missed %", "lane %", "cal p99 ms", "real time"):
+                "missed %", "lane %", "cal p99 ms OBUs / coll.", "real time"):
         t.add_column(col, justify="right")
     for r in sweep["rows"]:
         if r["obus"] is None:
@@ -108,7 +113,9 @@ def sweep_table(sweep: dict[str, Any]) -> Table:
         t.add_row(str(r["vehicles"]), str(r["obus"]), str(r["workers"]), _f(r["real_time_factor"], "", 3),
                   _f(r["report_lag_p99_ms"], "", 1), _f(r["can_late_pct"], "", 3), _f(r["obu_cpu_ms_per_sim_s"]),
                   _f(r["cpu_cores_used"]), str(r["lost"]), str(r["wrong"]), _f(r["missed_pct"], "", 1),
-                  _f(r["lane_correct_pct"]), _f(r["calibration_latency_p99_ms"], "", 1),
+                  _f(r["lane_correct_pct"]),
+                  f"{_f(r.get('obu_calibration_latency_p99_ms'), '', 1)} / "
+                  f"{_f(r['calibration_latency_p99_ms'], '', 1)}",
                   "yes" if r["holds_real_time"] else "NO")
     return t
 
@@ -168,7 +175,7 @@ def loadtest(
     The world is the load scenario on ``--road-db`` (the bundled corridor takes about 30 cars per 80 s signal
     cycle; ``road_db/data/ring.json`` about 400 at once). See ``--sweep`` for what "holds real time" means.
     """
-    console = Console(stderr=True)
+    console = Console(stderr=True, soft_wrap=True)  # a line per message, also in a log (no wrapping at 80)
     if road_db is not None and not road_db.is_file():
         raise CliError(f"--road-db: no such file {road_db}")
     if sumo is not None:
@@ -214,10 +221,19 @@ def loadtest(
                       TimeElapsedColumn(), console=console, transient=True) as bar:
             task = bar.add_task("sim time", total=duration, info="starting")
 
+            plain_every_s = max(10.0, duration / 10.0)  # no terminal (a log, CI): a line this often instead
+            next_plain = [plain_every_s]
+
             def on_progress(p: LoadProgress) -> None:
-                bar.update(task, completed=min(max(p.sim_s, 0.0), p.duration_s),
-                           info=f"{p.sim_s:5.1f} s  {p.reports_per_s:6.0f} reports/s  {p.calibrations} "
-                                f"calibrations  {p.accepted_reports} tracking")
+                info = (f"{p.sim_s:5.1f} s  {p.reports_per_s:6.0f} reports/s  {p.calibrations} calibrations  "
+                        f"{p.accepted_reports} tracking")
+                bar.update(task, completed=min(max(p.sim_s, 0.0), p.duration_s), info=info)
+                if not console.is_terminal:
+                    if p.sim_s < next_plain[0] - plain_every_s:  # a new run of a sweep
+                        next_plain[0] = plain_every_s
+                    if p.sim_s >= next_plain[0]:
+                        console.print(f"  sim time {info.strip()}")
+                        next_plain[0] = (p.sim_s // plain_every_s + 1) * plain_every_s
 
             def say(message: str) -> None:
                 console.print(message)

@@ -15,7 +15,8 @@ SWEEP_PANELS: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
     ("real-time factor", (("real_time_factor", "sim s / wall s"),)),
     ("lag (ms)", (("report_lag_p99_ms", "report -> collector p99"), ("can_late_max_ms", "CAN frame max late"))),
     ("CPU", (("obu_cpu_ms_per_sim_s", "ms per sim s per OBU"), ("cpu_cores_used", "cores used (all processes)"))),
-    ("calibration latency p99 (ms)", (("calibration_latency_p99_ms", "actuation -> collector"),)),
+    ("calibration latency p99 (ms)", (("obu_calibration_latency_p99_ms", "actuation -> OBUs"),
+                                      ("calibration_latency_p99_ms", "actuation -> collector"))),
     ("lane correct %", (("lane_correct_pct", "tracking reports"),)),
     ("association", (("missed_pct", "missed %"), ("wrong", "wrongly accepted"), ("lost", "calibrations lost"))),
 )

@@ -146,7 +146,9 @@ def build_report(*, config: Mapping[str, Any], score: RunScore, actuations: Sequ
 
     ``calibrations_received``: ``(loop_id, actuate_time_ns)`` of every calibration the collector got (common
     clock); ``reports``: ``(received_ns, t_ns, vehicle_id)`` of every position report; ``actuations`` on the sim
-    clock (``offset_ns`` earlier); ``worker_loops``: each worker's loop statistics (:mod:`cvis.loadtest_worker`).
+    clock (``offset_ns`` earlier); ``worker_loops``: each worker's loop statistics (:mod:`cvis.loadtest_worker`),
+    with ``calibration_rx_us``, the arrival - actuation time of every calibration each hosted OBU heard
+    (``latency_ms.actuation_to_obu``).
     ``realtime.holds_real_time`` is :func:`real_time_verdict`; ``realtime.obu_cpu_ms_per_sim_s`` the workers' CPU
     over the simulated run per simulated second per hosted OBU (ms).
     """
@@ -169,7 +171,13 @@ def build_report(*, config: Mapping[str, Any], score: RunScore, actuations: Sequ
         "missed_pct": 100.0 * score.missed / crossings if crossings else None, "wrong_items": wrong,
     }
     lags_ns = [rx - t for rx, t, _ in reports]
-    latency = {"actuation_to_collector": _lat(score.calibration_latency),
+    loops = worker_loops or {}
+    # every (OBU, calibration) it heard: arrival in the OBU's process minus actuation (cvis.loadtest_worker)
+    rx_ns = [1000 * int(us) for lp in loops.values() for us in lp.get("calibration_rx_us", ())]
+    latency = {"actuation_to_obu": _lat(latency_stats(rx_ns)),
+               "actuation_to_collector": _lat(score.calibration_latency),
+               "actuation_to_rsu_put": _lat(score.rsu_latency),
+               "rsu_put_to_collector": _lat(score.delivery_latency),
                "actuation_to_fix_report": _lat(score.fix_latency),
                "report_to_collector": _lat(latency_stats(lags_ns))}
     every = [e for errs in score.errors.values() for e in errs]
@@ -188,10 +196,10 @@ def build_report(*, config: Mapping[str, Any], score: RunScore, actuations: Sequ
         "calibrations": {"expected": len(expected), "received": len(got & expected), "lost": len(expected - got)},
         "unanswered_status": list(score.counts.unanswered),
     }
-    loops = worker_loops or {}
     procs = {p.name: {"pid": p.pid, "cpu_pct": finite(p.cpu_pct), "cpu_s": p.cpu_s, "rss_max_mb": p.rss_max_mb,
                       "obus": p.obus, "run_cpu_pct": finite(p.run_cpu_pct), "run_cpu_s": p.run_cpu_s,
-                      **({"loop": dict(loops[p.name])} if p.name in loops else {})} for p in processes}
+                      **({"loop": {k: v for k, v in loops[p.name].items() if k != "calibration_rx_us"}}
+                         if p.name in loops else {})} for p in processes}
     hosted = [p for p in processes if p.obus and p.run_cpu_s is not None and p.run_wall_s > 0]
     n_obus = sum(p.obus for p in hosted)
     per_obu_ms = (1e3 * sum(p.run_cpu_s or 0.0 for p in hosted) / max(p.run_wall_s for p in hosted) / n_obus

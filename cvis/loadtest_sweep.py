@@ -71,6 +71,7 @@ def sweep_row(vehicles: int, report: Mapping[str, Any] | None, error: str | None
         "wrong": _get(report, "association", "wrong"), "missed_pct": _get(report, "association", "missed_pct"),
         "ambiguous": _get(report, "association", "ambiguous"),
         "calibration_latency_p99_ms": _get(report, "latency_ms", "actuation_to_collector", "p99"),
+        "obu_calibration_latency_p99_ms": _get(report, "latency_ms", "actuation_to_obu", "p99"),
         "lane_correct_pct": _get(report, "accuracy", "tracking", "lane_correct_pct"),
     })
     return row

@@ -106,6 +106,7 @@ def worker_main(spec: WorkerSpec) -> None:
     deadline = time.monotonic() + spec.max_runtime_s
     hub = FeedHub(late_after_ns=round(spec.late_after_s * 1e9))
     loop = _LoopStats(spec.tick_s)
+    rx_us: list[int] = []
     with zenoh.open(client_config(spec.endpoint)) as session:
         daemons = [ObuDaemon(s, session, index, profile, feed_opener=hub.open_feed, poll_can=True) for s in settings]
         started: list[ObuDaemon] = []
@@ -134,6 +135,8 @@ def worker_main(spec: WorkerSpec) -> None:
                     d.flush_reports()
                 stop.wait(loop.turn(t0, time.monotonic(), time.thread_time() - c0))
             loop.end()
+            # every hosted OBU's arrival - actuation time of the calibrations it heard (the report's delivery latency)
+            rx_us = [ns // 1000 for d in daemons for ns in d.calibration_rx_latencies_ns]
             if profiler is not None and spec.profile_path is not None:
                 profiler.disable()
                 profiler.dump_stats(spec.profile_path)
@@ -142,7 +145,8 @@ def worker_main(spec: WorkerSpec) -> None:
                 d.close()
             hub.close()
     if spec.stats_path is not None:
-        Path(spec.stats_path).write_text(json.dumps(loop.as_dict()) + "\n", encoding="utf-8")
+        Path(spec.stats_path).write_text(json.dumps({**loop.as_dict(), "calibration_rx_us": rx_us}) + "\n",
+                                         encoding="utf-8")
     _say(spec.log_path, f"worker {spec.name} stopped: {loop.as_dict()}")
 
 

@@ -15,6 +15,7 @@ mixes the two takes ``offset_ns``.
   provenances of its reports) against who caused each actuation: correct, wrong (another car's crossing), missed;
 * :func:`calibration_latencies_ns` / :func:`fix_latencies_ns` / :func:`latency_stats` -- actuation to calibration
   received by the collector, and actuation to the first report carrying the fix (what a subscriber sees);
+  :func:`rsu_latencies_ns` / :func:`delivery_latencies_ns` split the first at the RSU's put (its ``sent_at_ns``);
 * :func:`calibration_counts` -- the daemons' status counters summed over restarts.
 """
 
@@ -46,10 +47,12 @@ __all__ = [
     "accuracy_rows",
     "calibration_counts",
     "calibration_latencies_ns",
+    "delivery_latencies_ns",
     "error_stats",
     "fix_latencies_ns",
     "latency_stats",
     "position_errors",
+    "rsu_latencies_ns",
     "score_association",
 ]
 
@@ -310,6 +313,16 @@ def calibration_latencies_ns(received: Iterable[tuple[int, CalibrationMessage]])
     return [t - m.actuate_time_ns for t, m in received]
 
 
+def rsu_latencies_ns(received: Iterable[tuple[int, CalibrationMessage]]) -> list[int]:
+    """The RSU's part of each calibration's latency: its ``sent_at_ns`` (the put) minus the actuation time, ns."""
+    return [m.sent_at_ns - m.actuate_time_ns for _, m in received]
+
+
+def delivery_latencies_ns(received: Iterable[tuple[int, CalibrationMessage]]) -> list[int]:
+    """The network's and the subscriber's part: receive time minus the RSU's ``sent_at_ns``, ns (same clock)."""
+    return [t - m.sent_at_ns for t, m in received]
+
+
 def fix_latencies_ns(received: Iterable[tuple[int, PositionReport]]) -> list[int]:
     """For each (vehicle, calibration) the first received report carrying it as provenance: its receive time
     minus the actuation time, ns. This bounds actuation -> applied from above (the OBU waits ``decision_delay_s``
@@ -380,6 +393,9 @@ class RunScore:
     association: dict[str, AssociationScore]
     counts: CalibrationCounts
     calibration_latency: LatencyStats
+    rsu_latency: LatencyStats
+    """Of ``calibration_latency``, the RSU's part (actuation -> its put) and the rest (its put -> the subscriber)."""
+    delivery_latency: LatencyStats
     fix_latency: LatencyStats
     actuations: int
     calibrations_received: int
@@ -415,4 +431,6 @@ def score_run(*, reports: Sequence[tuple[int, PositionReport]], calibrations: Se
         calibration_latency=latency_stats(calibration_latencies_ns(calibrations)),
         fix_latency=latency_stats(fix_latencies_ns(reports)),
         actuations=len(actuations), calibrations_received=len(calibrations), reports_received=len(reports),
+        rsu_latency=latency_stats(rsu_latencies_ns(calibrations)),
+        delivery_latency=latency_stats(delivery_latencies_ns(calibrations)),
     )

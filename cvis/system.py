@@ -320,11 +320,15 @@ class System:
             first_can_ns = self.wall_ns(self.run.first_frame_s)
             late_s = (time.time_ns() - first_can_ns) / 1e9
             self.late_start_s = max(late_s, 0.0)
-            say(f"{len(self.rsus)} RSUs and {len(self.obus)} OBUs running; first CAN frame "
+            say(f"{len(self.rsus)} RSUs and {self.obus_running_text()} running; first CAN frame "
                 + (f"{-late_s:.1f} s from now" if late_s < 0 else f"{late_s:.1f} s ago (late start)"))
         except BaseException:
             self.close()
             raise
+
+    def obus_running_text(self) -> str:
+        """How the OBU processes are counted in the start-up line (one process per OBU here)."""
+        return f"{len(self.obus)} OBUs"
 
     def __enter__(self) -> System:
         self.start()

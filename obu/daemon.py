@@ -318,6 +318,11 @@ class ObuDaemon:
             return False
         return True
 
+    @property
+    def calibration_rx_latencies_ns(self) -> list[int]:
+        """Arrival minus actuation time of the newest calibrations this OBU heard (ns; :mod:`obu.daemon_inbox`)."""
+        return self._inbox.rx_latencies_ns
+
     def flush_reports(self) -> int:
         """Put the reports made by steps with ``flush=False``; returns how many were put."""
         return self._outbox.flush()

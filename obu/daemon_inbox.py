@@ -7,6 +7,8 @@
   zenoh, never blocking, never raising.
 
 The queue is bounded (``maxsize``): a full queue drops the item and counts it (:attr:`Inbox.overflow`).
+:attr:`Inbox.rx_latencies_ns` keeps, for the newest ``latency_memory`` calibrations taken, arrival minus actuation
+time (what a load test reports as delivery to the OBUs; the two clocks are assumed one).
 :meth:`Inbox.drain` (main thread only) returns what waits, the polled samples first.
 """
 
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import queue
 import threading
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -51,8 +54,10 @@ InboxItem = MotionSample | QueuedCalibration | BadInput
 class Inbox:
     """A bounded queue of :data:`InboxItem` s between the callback threads and the main loop (module docstring)."""
 
-    def __init__(self, maxsize: int, clock_ns: Callable[[], int], max_batch: int = 10_000) -> None:
+    def __init__(self, maxsize: int, clock_ns: Callable[[], int], max_batch: int = 10_000,
+                 latency_memory: int = 4096) -> None:
         self._queue: queue.Queue[InboxItem] = queue.Queue(maxsize=maxsize)
+        self._rx_latencies: deque[int] = deque(maxlen=latency_memory)
         self._clock_ns = clock_ns
         self._max_batch = max_batch
         self._overflow_lock = threading.Lock()
@@ -93,6 +98,7 @@ class Inbox:
         if (where.section_id, where.loop_id) != (msg.section_id, msg.loop_id):
             self.put(BadInput("key_mismatch", key, f"message of loop {msg.loop_id!r} on section {msg.section_id!r}"))
             return
+        self._rx_latencies.append(received - msg.actuate_time_ns)  # deque.append: safe from any thread
         self.put(QueuedCalibration(msg, received))
 
     # -- the main loop -------------------------------------------------------------------------------------------
@@ -122,6 +128,11 @@ class Inbox:
     def empty(self) -> bool:
         """Nothing queued (polled samples not counted)."""
         return self._queue.empty()
+
+    @property
+    def rx_latencies_ns(self) -> list[int]:
+        """Arrival minus actuation time of the newest calibrations taken (ns; oldest first)."""
+        return list(self._rx_latencies)
 
     @property
     def overflow(self) -> int:

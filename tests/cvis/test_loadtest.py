@@ -62,6 +62,9 @@ def test_the_report_has_every_section_and_the_table_is_printed(outcome: Outcome)
     cfg = _section(outcome, "config")
     assert cfg["obus"] == 10 and cfg["workers"] == 2 and cfg["rsus"] == 2
     assert "calibrations lost" in outcome.proc.stdout and "real-time factor" in outcome.proc.stdout
+    assert "2 RSUs and 10 OBUs in 2 worker processes running" in outcome.proc.stderr
+    # no terminal: progress as a plain line every 10 s of simulated time (a live bar on a terminal)
+    assert sum(line.startswith("  sim time ") for line in outcome.proc.stderr.splitlines()) >= 2, outcome.proc.stderr
     for name in ("accuracy_vs_distance.png", "calibration_latency.png"):
         assert (outcome.plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -92,10 +95,22 @@ def test_tracking_reports_are_lane_level(outcome: Outcome) -> None:
     assert tracking["across"]["max_m"] < 1.5 and tracking["along"]["max_m"] < 3.0, tracking
 
 
+def procs_loop_keys(o: Outcome) -> set[str]:
+    """The keys of the workers' loop statistics in the report (the raw latencies stay out of it)."""
+    procs = _section(o, "processes")
+    return {k for p in procs.values() if isinstance(p, dict) for k in p.get("loop", {})}
+
+
 def test_latencies_processes_and_real_time(outcome: Outcome) -> None:
     lat = _section(outcome, "latency_ms")
     cal = lat["actuation_to_collector"]
     assert isinstance(cal, dict) and cal["n"] >= 10 and 0.0 < cal["max"] < 100.0, cal
+    rsu, rest = lat["actuation_to_rsu_put"], lat["rsu_put_to_collector"]  # the same messages, split at the put
+    assert isinstance(rsu, dict) and isinstance(rest, dict) and rsu["n"] == rest["n"] == cal["n"], lat
+    assert 0.0 <= rsu["p50"] <= cal["p50"] and 0.0 < rest["p50"] <= cal["p50"], lat
+    at_obus = lat["actuation_to_obu"]  # in the OBUs' own processes: each calibration reaches at least its car's OBU
+    assert isinstance(at_obus, dict) and at_obus["n"] >= cal["n"] and 0.0 < at_obus["p50"] < 100.0, lat
+    assert "calibration_rx_us" not in procs_loop_keys(outcome)
     procs = _section(outcome, "processes")
     assert set(procs) == {"collector", "router", "rsu_I1", "rsu_I2", "worker00", "worker01"}
     for name, p in procs.items():

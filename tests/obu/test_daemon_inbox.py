@@ -81,3 +81,4 @@ def test_calibrations_are_stamped_decoded_and_checked_against_their_key() -> Non
     assert isinstance(bad, BadInput) and bad.code == "bad_payload"
     assert isinstance(mismatch, BadInput) and mismatch.code == "key_mismatch" and "lp_e_link_1" in mismatch.reason
     assert isinstance(cal, QueuedCalibration) and cal.msg == msg and cal.received_at_ns == 42
+    assert inbox.rx_latencies_ns == [42 - msg.actuate_time_ns]  # the calibration taken; not the two refused
