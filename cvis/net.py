@@ -62,11 +62,14 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
         conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(settings.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
-    # A client must not try to reach peers it learns of by gossip at other addresses: explicit endpoints only.
     if settings.connect:
         conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
     if settings.listen:
         conf.insert_json5("listen/endpoints", json.dumps(settings.listen))
+    elif settings.mode == "peer" and settings.config_file is None:
+        # zenoh's default for a peer is to listen on every interface (tcp/[::]:0) and tell the others by gossip,
+        # who may then connect to it at a non-loopback address: a peer given no endpoint to listen on listens on none
+        conf.insert_json5("listen/endpoints", json.dumps([]))
     # zenoh's default backoff grows to several seconds: after a router restart a client would stay away for up to
     # ~3 s (measured with zenoh 1.10); capped, it is back within the cap.
     period_ms = max(1, round(settings.reconnect_period_max_s * 1000))

@@ -344,7 +344,7 @@ class ObuDaemon:
             if until_empty and (msg := bus.recv(0.0)) is not None:  # more than the limit waited: one more now
                 on_message(msg)
         except (can.CanError, OSError, ValueError) as exc:
-            self._listener.on_error(exc)
+            self._listener.record_bus_error(exc)  # the main loop paces itself: no pause
 
     def _process(self, items: list[InboxItem]) -> None:
         samples: list[MotionSample] = []

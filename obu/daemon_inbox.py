@@ -64,6 +64,7 @@ class Inbox:
         self._overflow = 0
         self._polled: list[InboxItem] | None = None
         self.high_water = 0
+        """The most items that waited at once (queued plus polled), at the start of a :meth:`drain`."""
 
     # -- producers (any thread) ----------------------------------------------------------------------------------
     def put(self, item: InboxItem) -> None:
@@ -111,6 +112,7 @@ class Inbox:
         first item when nothing was polled."""
         polled, self._polled = self._polled or [], None
         q = self._queue
+        waiting = q.qsize() + len(polled)  # the depth, not the batch (which max_batch caps)
         try:
             first = q.get(timeout=timeout_s) if timeout_s > 0 and not polled else q.get_nowait()
         except queue.Empty:
@@ -122,7 +124,7 @@ class Inbox:
                 items.append(get())
         except queue.Empty:
             pass
-        self.high_water = max(self.high_water, len(items))
+        self.high_water = max(self.high_water, waiting, len(items))
         return items
 
     def empty(self) -> bool:

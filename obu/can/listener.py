@@ -4,7 +4,10 @@ python-can's Notifier runs every listener in one thread; an exception escaping `
 thread, and with it delivery to every listener on the bus. :class:`SampleListener` therefore catches every
 ``Exception`` raised while decoding or inside the callback, counts and logs it, and goes on. (``KeyboardInterrupt``
 and ``SystemExit`` are not swallowed.) It also implements ``on_error``, so a bus read error is counted and logged
-and the Notifier keeps reading instead of stopping.
+and the Notifier keeps reading instead of stopping -- after a pause (10 ms, doubling to 1 s while the errors
+follow each other, back to 10 ms after a good frame): python-can retries at once, and a bus that keeps failing
+(unplugged adapter) would otherwise spin a core. :meth:`SampleListener.record_bus_error` counts without pausing
+(a caller that paces itself, e.g. a daemon polling the bus from its main loop).
 
 The callback runs in the Notifier's thread: it must be quick and must not block (hand the sample to a queue).
 """
@@ -12,6 +15,7 @@ The callback runs in the Notifier's thread: it must be quick and must not block 
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable
 
 import can
@@ -46,6 +50,8 @@ class SampleListener(can.Listener):
         on_sample: Callable[[MotionSample], object],
         *,
         time_ns: Callable[[can.Message], int] = message_t_ns,
+        sleep: Callable[[float], object] = time.sleep,
+        error_backoff_s: tuple[float, float] = (0.01, 1.0),
     ) -> None:
         self.decoder = decoder
         self.on_sample = on_sample
@@ -56,6 +62,9 @@ class SampleListener(can.Listener):
         self.callback_errors = 0
         self.bus_errors = 0
         self.last_error: str | None = None
+        self._sleep = sleep
+        self._backoff_s = error_backoff_s
+        self._error_streak = 0
 
     def on_message_received(self, msg: can.Message) -> None:
         try:
@@ -63,6 +72,7 @@ class SampleListener(can.Listener):
                 self.ignored += 1
                 return
             self.frames += 1
+            self._error_streak = 0
             sample = self.decoder.feed(msg.arbitration_id, msg.data, self.time_ns(msg))
         except Exception as exc:
             self.decoder_errors += 1
@@ -77,7 +87,15 @@ class SampleListener(can.Listener):
             self._record("sample callback failed at t_ns=%d", exc, self.callback_errors, sample.t_ns)
 
     def on_error(self, exc: Exception) -> None:
-        """Called by the Notifier when reading the bus raised: count, log, keep the Notifier running."""
+        """Called by the Notifier when reading the bus raised: count, log, pause (module docstring), keep the
+        Notifier running."""
+        self.record_bus_error(exc)
+        first, most = self._backoff_s
+        self._sleep(min(most, first * 2.0 ** min(self._error_streak, 30)))
+        self._error_streak += 1
+
+    def record_bus_error(self, exc: Exception) -> None:
+        """Count and log a failed bus read (no pause)."""
         self.bus_errors += 1
         self._record("CAN bus read failed", exc, self.bus_errors)
 

@@ -72,3 +72,10 @@ def test_zenoh_error_reason_drops_the_rust_source_location() -> None:
     reason = zenoh_error_reason(info.value)
     assert reason and ".rs:" not in reason and "/root/" not in reason, reason
     assert reason == zenoh_error_reason(Exception(str(info.value)))
+
+
+def test_a_peer_given_nothing_to_listen_on_listens_on_no_interface() -> None:
+    conf = zenoh_config(ZenohSettings(mode="peer", connect=["tcp/127.0.0.1:7447"]))
+    assert _get(conf, "listen/endpoints") == []  # zenoh's own default would be tcp/[::]:0, every interface
+    told = zenoh_config(ZenohSettings(mode="peer", connect=[], listen=["tcp/127.0.0.1:0"]))
+    assert _get(told, "listen/endpoints") == ["tcp/127.0.0.1:0"]

@@ -151,3 +151,32 @@ def test_bus_error_is_counted_and_the_notifier_goes_on(channel: str) -> None:
             tx.send(msg)
         assert _wait_for(lambda: len(samples) == 4)
     assert listener.last_error == "CanOperationError: driver hiccup"
+
+
+def test_a_bus_that_keeps_failing_does_not_spin_the_notifier(channel: str) -> None:
+    pauses: list[float] = []
+
+    def pause(seconds: float) -> None:  # a real pause, recorded
+        pauses.append(seconds)
+        time.sleep(seconds)
+
+    samples: list[MotionSample] = []
+    listener = SampleListener(FrameDecoder(SIM), samples.append, sleep=pause, error_backoff_s=(0.01, 0.08))
+    bus = _FlakyBus(channel=channel)
+    bus.failures = 10**9  # unplugged: every read fails
+    with bus, can.Notifier(bus, [listener], timeout=0.05):
+        time.sleep(0.6)
+    # without the pause python-can retries at once: hundreds of thousands of errors a second
+    assert 3 <= listener.bus_errors <= 15, listener.bus_errors
+    assert pauses[:4] == [0.01, 0.02, 0.04, 0.08] and max(pauses) == 0.08  # doubling, capped
+
+
+def test_a_good_frame_ends_the_error_streak(channel: str) -> None:
+    pauses: list[float] = []
+    listener = SampleListener(FrameDecoder(SIM), lambda _s: None, sleep=pauses.append)
+    for _ in range(3):
+        listener.on_error(can.CanOperationError("down"))
+    listener.on_message_received(_frames(1)[0])
+    listener.on_error(can.CanOperationError("down again"))
+    listener.record_bus_error(can.CanOperationError("polled: counted, no pause"))
+    assert pauses == [0.01, 0.02, 0.04, 0.01] and listener.bus_errors == 5

@@ -43,6 +43,15 @@ def test_a_full_inbox_drops_and_counts_and_polled_samples_come_first() -> None:
     assert [s.t_ns for s in inbox.drain(0.0) if isinstance(s, MotionSample)] == [11]
 
 
+def test_the_high_water_mark_is_the_queue_depth_not_the_batch() -> None:
+    inbox = Inbox(maxsize=100, clock_ns=lambda: 0, max_batch=10)
+    for k in range(150):
+        inbox.put(_sample(k))
+    assert inbox.overflow == 50
+    assert len(inbox.drain(0.0)) == 10  # a batch is capped...
+    assert inbox.high_water == 100  # ...but 100 waited
+
+
 def test_calibrations_are_stamped_decoded_and_checked_against_their_key() -> None:
     port = free_tcp_port()
     listen = zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{port}"]))
