@@ -172,6 +172,10 @@ class MessageSpec(_Frozen):
 class Limits(_Frozen):
     freshness_limit_s: float = Field(gt=0.0, le=10.0, description="a held value older than this is stale")
     gap_limit_s: float = Field(gt=0.0, le=60.0, description="a sample later than this after the previous -> gap")
+    jump_limit_s: float = Field(
+        default=2.0, gt=0.0, le=3600.0,
+        description="a frame this much later than the last sample is believed only once the next sample confirms it "
+        "(a lone frame stamped in the future would otherwise make every later frame 'out of order')")
 
 
 class VehicleProfile(_Frozen):

@@ -9,6 +9,14 @@ counted at the first failure:
 3. ``decode_errors``: the decoder raised, or a value is not finite;
 4. not matching the profile's ``match`` values (e.g. another OBD-II PID): counted as ``frames_skipped``;
 5. ``out_of_order``: older than the last sample (speed message) or than the value already held (other messages).
+6. a jump ahead in time: a frame more than ``limits.jump_limit_s`` (at least the gap limit) after the last sample is
+   believed only when the next speed frame confirms the new time line: a speed frame is held (no sample) until the
+   next one, which either confirms it (``time_jumps``: that next one is emitted, with FLAG_GAP; the held one is not)
+   or shows it a lone outlier (``time_outliers``: dropped, the time line unchanged); any other frame that far ahead
+   of the last sample is dropped as ``time_outliers``. Without this, one frame stamped an hour ahead would make
+   every good frame of that hour ``out_of_order``. Not handled: a receive clock that steps *back* by more than that
+   (every frame is then ``out_of_order`` until the clock passes its old time) -- bus timestamps want a monotonic
+   or disciplined clock.
 
 A frame that passes is counted ``decoded``; a rolling-counter jump is counted in ``counter_errors`` (the frame is
 kept). Each value is then checked on its own: a non-zero fault signal (``fault_flagged``, checked first), or
@@ -56,6 +64,8 @@ COUNTER_NAMES = (
     "out_of_range",
     "fault_flagged",
     "out_of_order",
+    "time_outliers",
+    "time_jumps",
     "gaps",
     "samples",
 )
@@ -141,6 +151,8 @@ class FrameDecoder:
         self._held: list[tuple[float, int] | None] = [None] * len(self._held_fields)
         self._freshness_ns = round(profile.limits.freshness_limit_s * 1e9)
         self._gap_ns = round(profile.limits.gap_limit_s * 1e9)
+        self._jump_ns = max(round(profile.limits.jump_limit_s * 1e9), self._gap_ns)
+        self._clock: list[int | None] = [None]  # the last sample's time, shared by every plan's handler
         self._plans: dict[int, _MessagePlan] = {}
         self._handlers: dict[int, Callable[[bytes | bytearray, int], MotionSample | None]] = {}
         for name in profile.messages:
@@ -218,9 +230,11 @@ class FrameDecoder:
             env = {"_cantools_decode": message.decode, "_names": plan.wanted}
         env.update(
             counters=self.counters, held=self._held, isfinite=math.isfinite, MotionSample=MotionSample,
+            sample_clock=self._clock,
             road_to_steering=steering_wheel_from_road_wheel, geometry=self.profile.geometry,
         )
-        src = _handler_source(plan, extraction, var, self._held_fields, self._freshness_ns, self._gap_ns, env)
+        src = _handler_source(plan, extraction, var, self._held_fields, self._freshness_ns, self._gap_ns, env,
+                              self._jump_ns)
         exec(compile(src, f"<FrameDecoder {plan.name}>", "exec"), env)  # source built from numbers and our names
         handler: Callable[[bytes | bytearray, int], MotionSample | None] = env["make"]()
         return handler
@@ -258,6 +272,7 @@ def _handler_source(
     freshness_ns: int,
     gap_ns: int,
     env: dict[str, Any],
+    jump_ns: int | None = None,
 ) -> str:
     """Python source of ``make()``, which returns the handler of one message plan: ``handler(data, t_ns)``.
 
@@ -267,8 +282,9 @@ def _handler_source(
     time and rolling counter; for the speed message the last sample's time) lives in ``make``'s closure.
     """
     state = "last_sample_t" if plan.trigger else "last_t"
-    out = ["def make():", f"    {state} = None", "    last_counter = None", "", "    def handler(data, t_ns):",
-           f"        nonlocal {state}, last_counter"]
+    extra = ", jump_t" if plan.trigger else ""
+    out = ["def make():", f"    {state} = None", "    last_counter = None", "    jump_t = None", "",
+           "    def handler(data, t_ns):", f"        nonlocal {state}, last_counter{extra}"]
 
     def emit(line: str, depth: int = 2) -> None:
         out.append("    " * depth + line)
@@ -308,6 +324,25 @@ def _handler_source(
     emit(f"if {state} is not None and t_ns < {state}:")
     emit("counters['out_of_order'] += 1", 3)
     emit("return None", 3)
+    if jump_ns is not None and plan.trigger:  # a jump ahead: believed once the next speed frame confirms it
+        emit("if jump_t is not None:")
+        emit("if t_ns >= jump_t:", 3)
+        emit("counters['time_jumps'] += 1", 4)
+        emit("jump_t = None", 4)
+        emit("else:", 3)
+        emit("counters['time_outliers'] += 1", 4)
+        emit("jump_t = None", 4)
+        emit(f"if t_ns - last_sample_t > {jump_ns}:", 4)
+        emit("jump_t = t_ns", 5)
+        emit("return None", 5)
+        emit(f"elif last_sample_t is not None and t_ns - last_sample_t > {jump_ns}:")
+        emit("jump_t = t_ns", 3)
+        emit("return None", 3)
+    elif jump_ns is not None:  # another message far ahead of the last sample: a lone outlier until shown otherwise
+        emit("clock_t = sample_clock[0]")
+        emit(f"if clock_t is not None and t_ns - clock_t > {jump_ns}:")
+        emit("counters['time_outliers'] += 1", 3)
+        emit("return None", 3)
     # values: sum, finite (else a decode error), faults, ranges; g{k} is None when source k's value is bad
     any_faults = any(src.faults for src in plan.sources)
     any_ranges = any(src.lo != -_INF or src.hi != _INF or src.dbc_ranges for src in plan.sources)
@@ -392,6 +427,7 @@ def _handler_source(
         emit(f"flags |= {FLAG_GAP}", 3)
         emit("counters['gaps'] += 1", 3)
         emit("last_sample_t = t_ns")
+        emit("sample_clock[0] = t_ns")
         emit("counters['samples'] += 1")
         fields.update(t_ns="t_ns", flags="flags")
         unknown = set(fields) - set(_SAMPLE_ATTRS)

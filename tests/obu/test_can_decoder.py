@@ -250,6 +250,42 @@ def test_gap_is_flagged() -> None:
     assert dec.counters["gaps"] == 1
 
 
+HOUR_NS = 3600 * 10**9
+
+
+def test_a_lone_frame_stamped_an_hour_ahead_is_dropped_and_the_time_line_goes_on() -> None:
+    dec = FrameDecoder(SIM)
+    before = [dec.feed(*wheels(20.0), t_ns=t * MS) for t in (0, 20, 40)]
+    assert dec.feed(*wheels(20.0), t_ns=40 * MS + HOUR_NS) is None  # held: the next frame decides
+    after = [dec.feed(*wheels(20.0), t_ns=t * MS) for t in (60, 80, 100)]
+    assert all(s is not None for s in before + after)  # without the hold: all three dropped as out of order
+    assert [s.t_ns for s in after if s is not None] == [60 * MS, 80 * MS, 100 * MS]
+    assert dec.counters["time_outliers"] == 1 and dec.counters["out_of_order"] == 0
+    assert dec.counters["time_jumps"] == 0 and dec.counters["gaps"] == 0
+
+
+def test_a_real_jump_ahead_is_taken_on_the_next_frame_as_a_gap() -> None:
+    dec = FrameDecoder(SIM)  # jump_limit_s 2 s (default); an outage of 5 s, then the frames go on
+    assert dec.feed(*wheels(20.0), t_ns=0) is not None
+    assert dec.feed(*wheels(20.0), t_ns=5_000 * MS) is None  # held
+    resumed = dec.feed(*wheels(20.0), t_ns=5_020 * MS)
+    assert resumed is not None and resumed.t_ns == 5_020 * MS and resumed.flags & FLAG_GAP
+    assert dec.feed(*wheels(20.0), t_ns=5_040 * MS) is not None
+    assert dec.counters["time_jumps"] == 1 and dec.counters["time_outliers"] == 0 and dec.counters["gaps"] == 1
+
+
+def test_a_steering_frame_stamped_far_ahead_does_not_hold_back_the_later_ones() -> None:
+    dec = FrameDecoder(SIM)
+    dec.feed(*frame("STEERING", STEER_ANGLE=10.0), t_ns=0)
+    assert dec.feed(*wheels(20.0), t_ns=10 * MS) is not None
+    dec.feed(*frame("STEERING", STEER_ANGLE=99.0), t_ns=15 * MS + HOUR_NS)  # dropped: not held as the newest
+    dec.feed(*frame("STEERING", STEER_ANGLE=12.0), t_ns=20 * MS)
+    s = dec.feed(*wheels(20.0), t_ns=30 * MS)
+    assert s is not None and not s.flags & FLAG_STALE_STEERING
+    assert s.steering_wheel_angle_rad == pytest.approx(math.radians(12.0), abs=1e-3)
+    assert dec.counters["time_outliers"] == 1 and dec.counters["out_of_order"] == 0
+
+
 def test_equal_timestamps_are_kept_older_dropped() -> None:
     dec = FrameDecoder(SIM)
     assert dec.feed(*wheels(20.0), t_ns=100 * MS) is not None
