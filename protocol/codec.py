@@ -123,7 +123,7 @@ def canonical_payload_bytes(data: bytes) -> bytes:
     text = _text("payload", data)
     try:
         obj = json.loads(text)
-    except (json.JSONDecodeError, RecursionError) as exc:
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, or an integer too long to convert
         raise ProtocolError("payload", "", f"not valid JSON: {exc}") from None
     if not isinstance(obj, dict):
         raise ProtocolError("payload", "", f"not a JSON object (got {type(obj).__name__})")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated
 
@@ -9,6 +10,9 @@ import typer
 
 from cvis.errors import CliError
 from cvis.heap import freeze_startup_heap
+
+MAX_LATENCY_MS = 3_600_000.0
+"""``--latency-ms`` at most one hour: any real processing delay is far below it."""
 
 app = typer.Typer(no_args_is_help=True, help="The roadside unit: loop actuations in, calibration messages out.")
 
@@ -28,8 +32,8 @@ def replay(
     actuations: Annotated[Path | None, typer.Option("--actuations", help="LoopActuation JSON Lines")] = None,
     rsu: Annotated[str | None, typer.Option("--rsu", help="only this RSU's loops")] = None,
     epoch_ns: Annotated[int, typer.Option("--epoch-ns", min=0, help="UTC ns of SUMO time 0")] = 0,
-    latency_ms: Annotated[float, typer.Option("--latency-ms", min=0.0, help="processing delay: sent_at - on_time")
-                          ] = 5.0,
+    latency_ms: Annotated[float, typer.Option(
+        "--latency-ms", help="processing delay: sent_at - on_time (>= 0, finite, at most one hour)")] = 5.0,
     speed_trap: Annotated[bool, typer.Option("--speed-trap", help="copy SUMO's speed and length (dual loops)")
                           ] = False,
 ) -> None:
@@ -46,6 +50,9 @@ def replay(
 
     if (sumo_instant is None) == (actuations is None):
         raise CliError("give exactly one of --sumo-instant FILE and --actuations FILE")
+    if not (math.isfinite(latency_ms) and 0.0 <= latency_ms <= MAX_LATENCY_MS):
+        raise CliError(f"--latency-ms: must be a finite number of milliseconds in [0, {MAX_LATENCY_MS:.0f}], "
+                       f"got {latency_ms}")
     index = RoadIndex.build(load_road_db(road_db if road_db is not None else default_db_path()))
     if rsu is not None:
         try:
@@ -60,10 +67,11 @@ def replay(
     for problem in summary.problems:
         typer.echo(f"{problem} [{problem.code}]", err=True)
     per_rsu = ", ".join(f"{k} {v}" for k, v in sorted(summary.per_rsu.items())) or "none"
+    off_updates = f", {summary.off_updates} off updates" if summary.off_updates else ""
     typer.echo(
         f"rsu replay: {summary.actuations_read} actuations read, {len(summary.problems)} skipped inputs, "
-        f"{summary.skipped_other_rsu} of other RSUs; {summary.messages_written} calibration messages ({per_rsu}) "
-        f"-> {out}",
+        f"{summary.skipped_other_rsu} of other RSUs{off_updates}; {summary.messages_written} calibration messages "
+        f"({per_rsu}) -> {out}",
         err=True,
     )
     if summary.messages_written == 0 and summary.problems:

@@ -10,8 +10,11 @@ On the network, for RSU ``R``:
   :data:`protocol.keys.CALIBRATION_QOS` (reliable, congestion control BLOCK, express, priority REAL_TIME);
 * a liveliness token on ``cvis/v1/alive/rsu/R``;
 * a status queryable on ``cvis/v1/status/rsu/R`` answering with a :class:`protocol.status.Heartbeat`: counters
-  (``actuations_seen``, ``messages_sent`` (calibrations published), ``rejected_<reason>``, ``merged_chatter``,
-  ``detector_faults``, ``calibrations_held`` / ``_expired``, ``queue_overflow``, ...), flags (``stuck_on``,
+  (``actuations_seen``, ``messages_sent`` (calibrations published), ``rejected_<reason>`` -- ``bad_payload``,
+  ``key_mismatch``, ``bad_time`` (a replay's or TraCI's time that maps onto no valid UTC ns time), ``bad_input``
+  (other bad file lines), ``calibration`` (an actuation that gives no valid calibration message) and one per
+  hygiene rule --, ``merged_chatter``, ``detector_faults``, ``calibrations_held`` / ``_expired``,
+  ``queue_overflow``, ...), flags (``stuck_on``,
   ``silent`` and per loop ``stuck_on_<loop>``, ``silent_<loop>``; ``no_router``, ``settling``, ``holding``,
   ``source_done``) and uptime.
 
@@ -25,9 +28,10 @@ router returns at once and the sample is silently lost; a publisher's matching s
 router link drops and true again when a subscriber is reachable. So a calibration is published only when its
 loop's publisher matches a subscriber and the link is not *settling* (``reconnect_settle_s`` after the router link
 came back, for the other clients to reconnect and redeclare their subscriptions); otherwise it is held, in
-actuation order, and published as soon as that holds, or dropped after ``hold_max_age_s`` (counted
-``calibrations_expired``; ``calibrations_unheard`` when the link was up but nobody listened to that loop). The
-session's reconnect period is capped at ``reconnect_period_max_s`` (zenoh's default backoff waits up to 4 s).
+actuation order, and published as soon as that holds, or dropped once held for ``hold_max_age_s`` (from when the
+daemon accepted the actuation; counted ``calibrations_expired``; ``calibrations_unheard`` when the link was up but
+nobody listened to that loop). The session's reconnect period is capped at ``reconnect_period_max_s`` (zenoh's
+default backoff waits up to 4 s; see :meth:`rsu.settings.RsuSettings.session_settings`).
 Calibrations are never lost silently; what the router had in flight when it died is (zenoh does not know either).
 """
 
@@ -43,6 +47,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
+from pydantic import ValidationError
 
 from cvis.net import open_session_retrying
 from cvis.pubsub import declare_publisher, is_matching, reply
@@ -51,10 +56,11 @@ from protocol.detector import LoopActuation
 from protocol.ids import MAX_FLAGS
 from protocol.keys import CALIBRATION_QOS, alive_key, calibration_key, status_key
 from protocol.status import Heartbeat
+from protocol.validation import from_validation_error
 from road_db import default_db_path
 from road_db.formats.json import load_road_db
 from road_db.index import RoadIndex
-from rsu.calibration import CalibrationError, build_calibration
+from rsu.calibration import build_calibration
 from rsu.hygiene import Hygiene, HygieneConfig, Reason
 from rsu.settings import RsuSettings
 from rsu.sources import DetectorSource, SourceEvent, open_source
@@ -121,7 +127,8 @@ class RsuDaemon:
         self.counters: dict[str, int] = dict.fromkeys((
             "actuations_seen", "messages_sent", "heartbeats_sent", "calibrations_held", "calibrations_expired",
             "calibrations_unheard", "publish_errors", "rejected_bad_payload", "rejected_key_mismatch",
-            "rejected_bad_input", "rejected_calibration", "router_reconnects", "latency_us_last", "latency_us_max",
+            "rejected_bad_input", "rejected_bad_time", "rejected_calibration", "router_reconnects", "latency_us_last",
+            "latency_us_max",
         ), 0)
         self._held: dict[str, deque[_Held]] = {loop: deque() for loop in loops}
         self._logged: dict[str, int] = {}
@@ -192,10 +199,9 @@ class RsuDaemon:
         return 0
 
     def _open_session(self, stop: threading.Event) -> zenoh.Session | _NoSession:
-        zs = self.settings.zenoh.model_copy(
-            update={"reconnect_period_max_s": self.settings.delivery.reconnect_period_max_s})
         try:
-            session = open_session_retrying(zs, stop, self.settings.delivery.startup_connect_timeout_s)
+            session = open_session_retrying(self.settings.session_settings(), stop,
+                                            self.settings.delivery.startup_connect_timeout_s)
         except ConnectionError as exc:
             raise DaemonError(str(exc)) from None
         return _NoSession() if session is None else session
@@ -252,7 +258,7 @@ class RsuDaemon:
     def _handle(self, event: SourceEvent) -> None:
         if event.problem is not None:
             code = event.problem.code
-            name = f"rejected_{code}" if code in ("bad_payload", "key_mismatch") else "rejected_bad_input"
+            name = f"rejected_{code}" if code in ("bad_payload", "key_mismatch", "bad_time") else "rejected_bad_input"
             self._count(name)
             self._warn(code, str(event.problem))
             return
@@ -306,9 +312,14 @@ class RsuDaemon:
         sent_at = self._clock_ns()
         try:
             msg = build_calibration(self.index, act, sender_id=self.rsu_id, seq=self._seq, sent_at_ns=sent_at)
-        except CalibrationError as exc:  # hygiene only lets owned loops through, so the database disagrees
+        except ValueError as exc:
+            # CalibrationError: hygiene only lets owned loops through, so the database disagrees; ValidationError:
+            # a value no calibration message can carry (the sources validate, so this is a last line of defence).
+            # Either way this one actuation is dropped, counted and logged: the daemon goes on with the others.
+            reason = from_validation_error("CalibrationMessage", exc) if isinstance(exc, ValidationError) else exc
             self._count("rejected_calibration")
-            self._warn("rejected_calibration", f"actuation of loop {act.loop_id!r}: {exc}")
+            self._warn("rejected_calibration",
+                       f"actuation of loop {act.loop_id!r} at {act.on_time_ns}: no calibration: {reason}")
             return True
         try:
             self._publishers[act.loop_id].put(encode(msg))

@@ -1,8 +1,8 @@
 """Detector feeds from files: JSON Lines of LoopActuation, and SUMO ``instantInductionLoop`` output XML.
 
 Both readers return the actuations they could read and the problems they met (file, line, a code, a message):
-a bad line or event is skipped and reported, never fatal. A file that cannot be read at all (missing, not XML)
-raises :class:`DetectorFileError`.
+a bad line or event is skipped and reported (one line each), never fatal. A file that cannot be read at all
+(missing, not XML, an unknown encoding) raises :class:`DetectorFileError`.
 
 SUMO ``instantInductionLoop`` output (``<instantE1>`` root, one ``<instantOut>`` per event)::
 
@@ -10,7 +10,7 @@ SUMO ``instantInductionLoop`` output (``<instantE1>`` root, one ``<instantOut>``
 
 * ``state="enter"`` -- the vehicle's front entered the detector: an actuation, ``on_time_ns =
   epoch_ns + round(time * 1e9)`` (SUMO's ``time`` is seconds since the simulation start; ``epoch_ns`` maps it onto
-  UTC ns, default 0);
+  UTC ns, default 0); a time that is not a number >= 0 or maps beyond int64 ns is reported (``bad_event``);
 * ``state="leave"`` -- its back left: the off time of that vehicle's open actuation on that detector (``occupancy_s``
   follows); a leave without an enter (the vehicle was on the loop at the start) is reported;
 * ``state="stay"`` and other states are ignored.
@@ -30,9 +30,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+from pydantic import ValidationError
+
 from protocol.codec import decode_loop_actuation
 from protocol.detector import LoopActuation
+from protocol.envelope import INT64_MAX
 from protocol.errors import ProtocolError
+from protocol.validation import from_validation_error
 from road_db.formats.sumo_xml import db_id
 
 __all__ = ["DetectorFileError", "InputProblem", "SourcedActuation", "read_actuations_jsonl", "read_sumo_instant"]
@@ -142,11 +146,16 @@ def read_sumo_instant(
         if not (math.isfinite(time_s) and time_s >= 0.0):
             problem("bad_event", f"<instantOut id={attrs['id']!r}>: time {attrs['time']!r} is not a time >= 0")
             return
+        offset_ns = time_s * 1e9
+        t_ns = epoch_ns + round(offset_ns) if math.isfinite(offset_ns) else None
+        if t_ns is None or t_ns > INT64_MAX:
+            problem("bad_event", f"<instantOut id={attrs['id']!r}>: time {attrs['time']!r} s after the epoch "
+                    f"{epoch_ns} is beyond the int64 nanosecond range")
+            return
         loop_id = db_id(attrs["id"])
         if loop_id not in loop_rsu:
             problem("unknown_loop", f"detector {attrs['id']!r} is not a loop of the road database")
             return
-        t_ns = epoch_ns + round(time_s * 1e9)
         key = (loop_id, attrs["vehID"])
         if state == "enter":
             if key in open_:
@@ -169,6 +178,8 @@ def read_sumo_instant(
     except xml.parsers.expat.ExpatError as exc:
         raise DetectorFileError(f"{path}:{exc.lineno}: not well-formed XML: "
                                 f"{xml.parsers.expat.ErrorString(exc.code)}") from None
+    except LookupError as exc:  # the XML declaration names an encoding Python does not know
+        raise DetectorFileError(f"{path}:{parser.CurrentLineNumber}: cannot read the XML: {exc}") from None
     done.extend(open_.values())
     done.sort(key=lambda e: (e.on_time_ns, e.loop_id))
     out: list[SourcedActuation] = []
@@ -180,6 +191,7 @@ def read_sumo_instant(
                 occupancy_s=None if e.off_time_ns is None else (e.off_time_ns - e.on_time_ns) / 1e9,
                 speed_mps=e.speed_mps if speed_trap else None, vehicle_length_m=e.length_m if speed_trap else None,
             )))
-        except ValueError as exc:
-            problems.append(InputProblem(f"{path}:{e.line}", "bad_event", str(exc)))
+        except ValueError as exc:  # a ValidationError: e.g. an occupancy beyond the protocol's limit
+            reason = from_validation_error("LoopActuation", exc) if isinstance(exc, ValidationError) else exc
+            problems.append(InputProblem(f"{path}:{e.line}", "bad_event", str(reason)))
     return out, problems

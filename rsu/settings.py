@@ -10,6 +10,7 @@ Unknown fields are errors everywhere (a typo must not pass silently). :func:`loa
 :class:`SettingsError` with one ``<file>: <field>: <reason>`` line per problem.
 
 Units are in the field names (``_s`` seconds, ``_ms`` milliseconds, ``_ns`` UTC nanoseconds since the epoch).
+Numbers must be finite (``inf`` and ``nan`` are errors) and every duration has an upper bound.
 """
 
 from __future__ import annotations
@@ -18,13 +19,14 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 from pydantic_settings import (
     SettingsConfigDict,
 )
 
 from cvis.net import ZenohSettings
 from cvis.settings_files import SettingsError, TomlLayeredSettings, load_layered
+from protocol.envelope import INT64_MAX
 from protocol.ids import Id
 
 __all__ = [
@@ -40,11 +42,14 @@ __all__ = [
 
 ENV_PREFIX = "CVIS_RSU_"
 
+DAY_S = 86_400.0
+"""Upper bound of the hygiene durations: longer thresholds mean the rule is off in practice."""
+
 SourceKind = Literal["zenoh", "jsonl", "sumo-instant", "sim", "traci"]
 
 
 class _Group(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 class SourceSettings(_Group):
@@ -70,9 +75,9 @@ class SourceSettings(_Group):
     path: Path | None = None
     realtime: bool = True
     speed: float = Field(default=1.0, gt=0.0, le=1000.0, description="replay speed factor (2 = twice real time)")
-    epoch_ns: int | None = Field(default=None, ge=0, description="UTC ns that the file's time 0 maps to")
+    epoch_ns: int | None = Field(default=None, ge=0, le=INT64_MAX, description="UTC ns that the file's time 0 maps to")
     lead_s: float = Field(default=1.0, ge=0.0, le=3600.0, description="epoch = start + lead_s when epoch_ns unset")
-    file_t0_ns: int | None = Field(default=None, ge=0, description="the file time mapped onto the epoch")
+    file_t0_ns: int | None = Field(default=None, ge=0, le=INT64_MAX, description="the file time mapped onto the epoch")
     exit_at_end: bool = Field(default=False, description="stop the daemon once a replay is done and delivered")
     speed_trap: bool = Field(default=False, description="sumo-instant/traci: copy SUMO's speed and length")
     sim_actuations_file: str = Field(default="actuations.jsonl", min_length=1)
@@ -92,10 +97,13 @@ class HygieneSettings(_Group):
     """Detector hygiene thresholds (see :mod:`rsu.hygiene`)."""
 
     debounce_ms: float = Field(default=20.0, ge=0.0, le=1000.0, description="on-off-on within this = one vehicle")
-    stuck_on_s: float = Field(default=120.0, gt=0.0, description="occupied longer than this: stuck on")
-    silent_s: float = Field(default=600.0, gt=0.0, description="no actuation this long while others are active")
-    silent_abs_s: float | None = Field(default=None, gt=0.0, description="no actuation this long, whatever others do")
-    max_skew_s: float = Field(default=2.0, gt=0.0, description="reject on times farther than this from the clock")
+    stuck_on_s: float = Field(default=120.0, gt=0.0, le=DAY_S, description="occupied longer than this: stuck on")
+    silent_s: float = Field(default=600.0, gt=0.0, le=DAY_S,
+                            description="no actuation this long while others are active")
+    silent_abs_s: float | None = Field(default=None, gt=0.0, le=DAY_S,
+                                       description="no actuation this long, whatever others do")
+    max_skew_s: float = Field(default=2.0, gt=0.0, le=DAY_S,
+                              description="reject on times farther than this from the clock")
 
 
 class DeliverySettings(_Group):
@@ -103,7 +111,11 @@ class DeliverySettings(_Group):
 
     A calibration is published as soon as its loop's publisher has a matching subscriber; until then (no router, no
     OBU listening yet, or within ``reconnect_settle_s`` after the router link came back) it is held, and dropped
-    with a counter once its actuation is older than ``hold_max_age_s``.
+    with a counter once it has been held longer than ``hold_max_age_s``: the age counts from when the daemon
+    accepted its actuation (the RSU clock at that moment), not from the actuation's on time.
+
+    ``reconnect_period_max_s`` caps zenoh's reconnect backoff. ``[zenoh] reconnect_period_max_s`` is the same knob:
+    when only that one is given it is honoured; giving both with different values is an error.
     """
 
     hold_max_age_s: float = Field(default=5.0, ge=0.0, le=600.0)
@@ -116,13 +128,14 @@ class RsuSettings(TomlLayeredSettings):
     """Everything the RSU daemon needs. ``loops``: an explicit subset of the RSU's loops (default: all of them)."""
 
     model_config = SettingsConfigDict(
-        env_prefix=ENV_PREFIX, env_nested_delimiter="__", extra="forbid", frozen=True, case_sensitive=False
+        env_prefix=ENV_PREFIX, env_nested_delimiter="__", extra="forbid", frozen=True, case_sensitive=False,
+        allow_inf_nan=False,
     )
 
     rsu_id: Id
     road_db: Path | None = Field(default=None, description="road database JSON (default: the bundled corridor)")
-    loops: list[Id] | None = None
-    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    loops: list[Id] | None = Field(default=None, description="at least one loop; unset: all the RSU's loops")
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings, description="mode client or peer (not router)")
     source: SourceSettings = Field(default_factory=SourceSettings)
     hygiene: HygieneSettings = Field(default_factory=HygieneSettings)
     delivery: DeliverySettings = Field(default_factory=DeliverySettings)
@@ -135,6 +148,40 @@ class RsuSettings(TomlLayeredSettings):
         "replay's due times wake the loop at once)")
     queue_size: int = Field(default=100_000, ge=16, le=10_000_000, description="zenoh feed queue before overflow")
 
+    @field_validator("loops")
+    @classmethod
+    def _some_loops(cls, loops: list[str] | None) -> list[str] | None:
+        if loops is not None and not loops:
+            raise ValueError("an empty list: give at least one loop of the RSU, or leave loops out for all of them")
+        return loops
+
+    @field_validator("zenoh")
+    @classmethod
+    def _client_or_peer(cls, zenoh: ZenohSettings) -> ZenohSettings:
+        if zenoh.mode not in ("client", "peer"):
+            raise ValueError(f"mode {zenoh.mode!r}: the RSU joins the zenoh network as a 'client' or a 'peer' "
+                             "(run `cvis router` for a router)")
+        return zenoh
+
+    @field_validator("delivery")
+    @classmethod
+    def _one_reconnect_cap(cls, d: DeliverySettings, info: ValidationInfo) -> DeliverySettings:
+        z = info.data.get("zenoh")  # validated before delivery (field order); absent if it was invalid
+        name = "reconnect_period_max_s"
+        if (isinstance(z, ZenohSettings) and name in z.model_fields_set and name in d.model_fields_set
+                and z.reconnect_period_max_s != d.reconnect_period_max_s):
+            raise ValueError(
+                f"reconnect_period_max_s {d.reconnect_period_max_s:g} but zenoh.reconnect_period_max_s "
+                f"{z.reconnect_period_max_s:g}: the same setting, give one of them (or the same value)")
+        return d
+
+    def session_settings(self) -> ZenohSettings:
+        """The zenoh settings the daemon opens its session with: ``zenoh`` with the reconnect cap of ``delivery``,
+        or the one of ``[zenoh]`` when only that one was given (see :class:`DeliverySettings`)."""
+        name = "reconnect_period_max_s"
+        if name in self.zenoh.model_fields_set and name not in self.delivery.model_fields_set:
+            return self.zenoh
+        return self.zenoh.model_copy(update={name: self.delivery.reconnect_period_max_s})
 
 
 _FILE_FIELDS = (("road_db",), ("source", "path"), ("zenoh", "config_file"))

@@ -11,9 +11,12 @@ blocks: the daemon sleeps, at most until :meth:`DetectorSource.next_due_ns`.
   an actuation of file time ``t`` is due at ``epoch_ns + (t - file_t0_ns) / speed`` and its on/off times are
   rewritten onto that clock (occupancy scaled with them). As fast as possible: all due at once, times unchanged
   unless ``epoch_ns`` is given; the clock of an event is then its own on time (a virtual clock: the time-skew rule
-  of :mod:`rsu.hygiene` does not apply to old files). Actuations of other RSUs in the file are skipped (counted).
+  of :mod:`rsu.hygiene` does not apply to old files). Actuations of other RSUs in the file are skipped (counted). An
+  actuation whose rewritten times are not valid (before 1970 or beyond int64 ns, e.g. ``epoch_ns`` 0 with a
+  ``file_t0_ns`` after it) is a problem event (code ``bad_time``), not an actuation.
 * :class:`TraciSource` (``traci``) -- a running SUMO, stepped by this client, its induction loops read with
-  ``traci.inductionloop.getVehicleData`` after every step; SUMO time 0 is the epoch.
+  ``traci.inductionloop.getVehicleData`` after every step; SUMO time 0 is the epoch. A vehicle whose times map
+  onto no valid UTC ns time is a problem event (code ``bad_time``) too.
 """
 
 from __future__ import annotations
@@ -32,11 +35,14 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
+from pydantic import ValidationError
 
 from protocol.codec import decode_loop_actuation
 from protocol.detector import LoopActuation
+from protocol.envelope import INT64_MAX
 from protocol.errors import ProtocolError
 from protocol.keys import detector_rsu_selector, parse_detector_key
+from protocol.validation import from_validation_error
 from rsu.detector_files import (
     DetectorFileError,
     InputProblem,
@@ -178,6 +184,19 @@ def _scaled(t_ns: int, t0_ns: int, epoch_ns: int, speed: float) -> int:
     return epoch_ns + round((t_ns - t0_ns) / speed)
 
 
+def _checked_actuation(**fields: Any) -> LoopActuation:
+    """A :class:`LoopActuation` from computed values, validated; :class:`ProtocolError` (one line naming the field)
+    when a value is out of range (a rewritten time before 1970 or beyond int64 ns)."""
+    for name in ("on_time_ns", "off_time_ns"):  # named first: sent_at_ns (= on time) would be reported before them
+        t = fields.get(name)
+        if isinstance(t, int) and not 0 <= t <= INT64_MAX:
+            raise ProtocolError("LoopActuation", name, f"{t} is not a UTC ns time (0 to {INT64_MAX})")
+    try:
+        return LoopActuation.model_validate(fields)
+    except ValidationError as exc:
+        raise from_validation_error("LoopActuation", exc) from None
+
+
 class ReplaySource(DetectorSource):
     """A file's actuations (already read), emitted in on-time order, in real time or as fast as possible.
 
@@ -222,6 +241,7 @@ class ReplaySource(DetectorSource):
         self._started = True
 
     def _mapped(self, act: LoopActuation) -> LoopActuation:
+        """``act`` with its times rewritten onto the epoch; :class:`ProtocolError` when they are not valid."""
         if self.epoch_ns is None:
             return act
         e, t0, k = self.epoch_ns, self.file_t0_ns, self.speed
@@ -231,7 +251,8 @@ class ReplaySource(DetectorSource):
             occ: float | None = (off - on) / 1e9
         else:
             occ = None if act.occupancy_s is None else act.occupancy_s / k
-        return act.model_copy(update={"on_time_ns": on, "off_time_ns": off, "occupancy_s": occ, "sent_at_ns": on})
+        return _checked_actuation(**{**act.model_dump(), "on_time_ns": on, "off_time_ns": off, "occupancy_s": occ,
+                                    "sent_at_ns": on})
 
     def due_ns(self, index: int) -> int:
         """When item ``index`` is due (UTC ns); its mapped on time in real time, else 0 (at once)."""
@@ -260,7 +281,12 @@ class ReplaySource(DetectorSource):
                 break
             item = self._items[self._next]
             self._next += 1
-            act = self._mapped(item.actuation)
+            try:
+                act = self._mapped(item.actuation)
+            except ProtocolError as exc:
+                out.append(SourceEvent(now_ns, item.where, problem=InputProblem(item.where, "bad_time", (
+                    f"on the epoch {self.epoch_ns} (file time {self.file_t0_ns}, speed {self.speed:g}): {exc}"))))
+                continue
             if self.realtime:
                 out.append(SourceEvent(now_ns, item.where, actuation=act))
             else:
@@ -273,11 +299,15 @@ def sim_run_t0_ns(run_dir: Path) -> int:
     summary = run_dir / "summary.json"
     if summary.exists():
         try:
-            t0 = json.loads(summary.read_text(encoding="utf-8")).get("t0_ns")
-        except (OSError, ValueError) as exc:
+            data = json.loads(summary.read_text(encoding="utf-8"))
+        except (OSError, ValueError, RecursionError) as exc:  # ValueError: JSONDecodeError, UnicodeDecodeError
             raise SourceError(f"{summary}: cannot read t0_ns: {exc}") from None
-        if not isinstance(t0, int) or t0 < 0:
-            raise SourceError(f"{summary}: t0_ns must be an integer >= 0, got {t0!r}")
+        if not isinstance(data, dict):
+            raise SourceError(f"{summary}: not a sim run summary (a JSON object with t0_ns), "
+                              f"got a JSON {type(data).__name__}")
+        t0 = data.get("t0_ns")
+        if isinstance(t0, bool) or not isinstance(t0, int) or not 0 <= t0 <= INT64_MAX:
+            raise SourceError(f"{summary}: t0_ns must be an integer in [0, {INT64_MAX}] (UTC ns), got {t0!r}")
         return t0
     from sim.world import DEFAULT_T0_NS
 
@@ -411,14 +441,19 @@ class TraciSource(DetectorSource):
         # its FCD and instantInductionLoop output): take the step off.
         on = self.epoch_ns + round(entry_s * 1e9) - self.step_ns
         off = max(on, self.epoch_ns + round(exit_s * 1e9) - self.step_ns) if exit_s >= entry_s else None
-        act = LoopActuation(
-            sender_id=f"traci-{self.rsu_id}"[:64], seq=self._seq, sent_at_ns=on, rsu_id=self.rsu_id,
-            loop_id=self._detectors[det], on_time_ns=on, off_time_ns=off,
-            occupancy_s=None if off is None else (off - on) / 1e9,
-            vehicle_length_m=length_m if self.speed_trap and 0.0 < length_m <= 50.0 else None,
-        )
+        where = f"traci:{det}"
+        try:
+            act = _checked_actuation(
+                sender_id=f"traci-{self.rsu_id}"[:64], seq=self._seq, sent_at_ns=on, rsu_id=self.rsu_id,
+                loop_id=self._detectors[det], on_time_ns=on, off_time_ns=off,
+                occupancy_s=None if off is None else (off - on) / 1e9,
+                vehicle_length_m=length_m if self.speed_trap and 0.0 < length_m <= 50.0 else None,
+            )
+        except ProtocolError as exc:
+            return SourceEvent(now_ns, where, problem=InputProblem(where, "bad_time", (
+                f"vehicle entering at SUMO time {entry_s:g} s, on the epoch {self.epoch_ns}: {exc}")))
         self._seq += 1
-        return SourceEvent(now_ns if self.realtime else on, f"traci:{det}", actuation=act,
+        return SourceEvent(now_ns if self.realtime else on, where, actuation=act,
                            wall_ns=None if self.realtime else now_ns)
 
     def close(self) -> None:

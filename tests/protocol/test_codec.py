@@ -181,6 +181,16 @@ def test_canonical_payload_bytes_rejects_non_objects(payload: bytes) -> None:
         canonical_payload_bytes(payload)
 
 
+def test_canonical_payload_bytes_rejects_an_integer_too_long_to_convert() -> None:
+    """Python's json refuses integers of more than 4300 digits with a plain ValueError: still a ProtocolError."""
+    payload = b'{"a":' + b"1" * 5000 + b"}"
+    with pytest.raises(ProtocolError, match=r"^payload: not valid JSON: .*4300 digits"):
+        canonical_payload_bytes(payload)
+    for decode in ALL_DECODERS:  # the decoders (pydantic's parser) agree
+        with pytest.raises(ProtocolError, match="not valid JSON"):
+            decode(payload)
+
+
 # --- rejections: every failure is a ProtocolError naming the field -----------------------------------------------
 
 

@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import itertools
 import json
+import logging
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -38,7 +40,10 @@ from road_db.formats.json import load_road_db, save_road_db
 from road_db.formats.sumo import import_sumo
 from road_db.index import RoadIndex
 from rsu.calibration import build_calibration
+from rsu.daemon import RsuDaemon
+from rsu.detector_files import SourcedActuation
 from rsu.settings import SettingsError, load_settings
+from rsu.sources import ReplaySource
 from tests.conftest import REPO, free_tcp_port
 from tests.processes import Proc
 from tests.rsu.test_sources import make_sumo_world, start_sumo
@@ -307,6 +312,82 @@ def test_invalid_settings_are_clear_errors(tmp_path: Path) -> None:
     assert "error: settings: rsu_id: unknown RSU 'rsu_X' in the road database" in out.stderr
 
 
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "cvis", *args], capture_output=True, text=True, timeout=30,
+                          cwd=REPO)
+
+
+@pytest.mark.parametrize(("line", "field", "message"), [
+    ("stuck_on_s = inf", "hygiene.stuck_on_s", "Input should be a finite number"),
+    ("silent_s = nan", "hygiene.silent_s", "Input should be a finite number"),
+    ("silent_abs_s = inf", "hygiene.silent_abs_s", "Input should be a finite number"),
+    ("max_skew_s = inf", "hygiene.max_skew_s", "Input should be a finite number"),
+    ("stuck_on_s = 1e300", "hygiene.stuck_on_s", "Input should be less than or equal to 86400"),
+    ("silent_s = 86400.5", "hygiene.silent_s", "Input should be less than or equal to 86400"),
+    ("silent_abs_s = 1e12", "hygiene.silent_abs_s", "Input should be less than or equal to 86400"),
+    ("max_skew_s = 1e19", "hygiene.max_skew_s", "Input should be less than or equal to 86400"),
+])
+def test_hygiene_durations_must_be_finite_and_bounded(tmp_path: Path, line: str, field: str, message: str) -> None:
+    conf = tmp_path / "rsu.toml"
+    conf.write_text(f'rsu_id = "rsu_I1"\n[hygiene]\n{line}\n')
+    with pytest.raises(SettingsError) as err:
+        load_settings(conf)
+    assert f"{conf}: {field}: {message}" in str(err.value)
+    ok = load_settings(None, {"rsu_id": RSU, "hygiene": {field.split(".")[1]: 86_400.0}})
+    assert getattr(ok.hygiene, field.split(".")[1]) == 86_400.0
+
+
+def test_an_infinite_threshold_on_the_command_line_is_a_clear_error() -> None:
+    """Used to be an OverflowError traceback (round(inf * 1e9)) when the daemon was built."""
+    out = _cli("rsu", "run", "--rsu-id", RSU, "--max-skew-s", "inf")
+    assert out.returncode == 2, out.stderr
+    assert "Traceback" not in out.stderr
+    assert "error: settings: hygiene.max_skew_s: Input should be a finite number" in out.stderr
+    out = _cli("rsu", "run", "--rsu-id", RSU, "--epoch-ns", str(2**63))
+    assert out.returncode == 2 and "source.epoch_ns: Input should be less than or equal to 9223372036854775807" in (
+        out.stderr)
+
+
+def test_loops_must_not_be_empty_and_the_mode_is_client_or_peer(tmp_path: Path) -> None:
+    conf = tmp_path / "rsu.toml"
+    conf.write_text('rsu_id = "rsu_I1"\nloops = []\n')
+    with pytest.raises(SettingsError, match=r"rsu\.toml: loops: an empty list: give at least one loop of the RSU, "
+                       "or leave loops out for all of them"):
+        load_settings(conf)
+    conf.write_text('rsu_id = "rsu_I1"\n[zenoh]\nmode = "router"\n')
+    with pytest.raises(SettingsError, match=r"rsu\.toml: zenoh: mode 'router': the RSU joins the zenoh network as "
+                       "a 'client' or a 'peer'"):
+        load_settings(conf)
+    assert load_settings(conf, {"zenoh": {"mode": "peer"}}).zenoh.mode == "peer"
+    out = _cli("rsu", "run", "--rsu-id", RSU, "--mode", "router")
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "error: settings: zenoh: mode 'router': the RSU joins the zenoh network as a 'client' or a 'peer'" in (
+        out.stderr)
+
+
+def _retry_max_ms(conf: Path, overrides: dict[str, object] | None = None) -> int:
+    settings = load_settings(conf, overrides)
+    return int(json.loads(zenoh_config(settings.session_settings()).get_json("connect/retry"))["period_max_ms"])
+
+
+def test_the_users_zenoh_reconnect_cap_is_honoured(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``[zenoh] reconnect_period_max_s`` used to be overwritten by ``delivery``'s default (1 s) without a word."""
+    conf = tmp_path / "rsu.toml"
+    conf.write_text('rsu_id = "rsu_I1"\n')
+    assert _retry_max_ms(conf) == 1000  # the default
+    conf.write_text('rsu_id = "rsu_I1"\n[zenoh]\nreconnect_period_max_s = 3.0\n')
+    assert _retry_max_ms(conf) == 3000
+    conf.write_text('rsu_id = "rsu_I1"\n[delivery]\nreconnect_period_max_s = 2.5\n')
+    assert _retry_max_ms(conf) == 2500
+    conf.write_text('rsu_id = "rsu_I1"\n[zenoh]\nreconnect_period_max_s = 2.0\n'
+                    '[delivery]\nreconnect_period_max_s = 2.0\n')  # both, the same value: fine
+    assert _retry_max_ms(conf) == 2000
+    monkeypatch.setenv("CVIS_RSU_DELIVERY__RECONNECT_PERIOD_MAX_S", "4")
+    with pytest.raises(SettingsError, match=r"delivery: reconnect_period_max_s 4 but zenoh\.reconnect_period_max_s "
+                       "2: the same setting, give one of them"):
+        load_settings(conf)
+
+
 def test_settings_precedence_cli_over_environment_over_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     conf = tmp_path / "rsu.toml"
     conf.write_text('rsu_id = "rsu_I1"\nroad_db = "db.json"\n[source]\nkind = "jsonl"\npath = "a.jsonl"\n'
@@ -364,6 +445,85 @@ def test_jsonl_replay_in_real_time(tmp_path: Path) -> None:
     assert [r.msg.loop_id for r in got] == MY_LOOPS[:4]
     lateness_ms = [(r.t_ns - r.msg.actuate_time_ns) / 1e6 for r in got]
     assert all(0 <= x < 40 for x in lateness_ms), lateness_ms
+
+
+# --- bad actuations at run time: counted, never fatal ------------------------------------------------------------
+
+
+def test_a_replayed_time_mapped_before_1970_is_counted_and_the_replay_goes_on(tmp_path: Path) -> None:
+    """The reviewer's case: ``--epoch-ns 0 --file-t0-ns 5e9`` maps an actuation at 1 s to -4 s. It used to reach the
+    calibration builder unvalidated and end the daemon (exit 2, mid-run); now it is one ``rejected_bad_time``."""
+    acts = [actuation(MY_LOOPS[0], 1 * S, 1 * S + 200 * MS), actuation(MY_LOOPS[1], 6 * S, 6 * S + 300 * MS),
+            actuation(MY_LOOPS[2], 7 * S)]
+    path = tmp_path / "ok.jsonl"
+    _write_jsonl(path, acts)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = start_router(endpoint)
+    try:
+        with zenoh.open(client_config(endpoint)) as session:
+            listener = Listener(session)
+            rsu = start_rsu(endpoint, "--source", "jsonl", "--path", str(path), "--asap", "--epoch-ns", "0",
+                            "--file-t0-ns", "5000000000")
+            got = listener.wait(2, timeout_s=10)
+            status = query_status(session, until=lambda hb: "source_done" in hb.flags)
+            time.sleep(0.3)
+            alive = rsu.popen.poll() is None
+            rc = rsu.stop(signal.SIGINT)
+    finally:
+        router.stop()
+    log = "".join(rsu.lines)
+    assert alive and rc == 0, log
+    assert [(r.msg.loop_id, r.msg.actuate_time_ns, r.msg.off_time_ns) for r in listener.got] == [
+        (MY_LOOPS[1], 1 * S, 1 * S + 300 * MS), (MY_LOOPS[2], 2 * S, None)]
+    assert len(got) == 2
+    assert status.counters["rejected_bad_time"] == 1
+    assert status.counters["messages_sent"] == 2 and status.counters["rejected_calibration"] == 0
+    assert (f"{path}:1: on the epoch 0 (file time 5000000000, speed 1): LoopActuation.on_time_ns: -4000000000 is "
+            "not a UTC ns time (0 to 9223372036854775807) [bad_time]") in log
+    assert "Traceback" not in log and "error:" not in log
+
+
+def test_an_actuation_that_gives_no_valid_calibration_is_counted_and_dropped(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Last line of defence: an actuation no source should let through (built unvalidated here, a time before
+    1970) passes hygiene, then fails the calibration message's validation: ``rejected_calibration``, one log line,
+    and the daemon publishes the good actuations around it and ends normally."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    settings = load_settings(None, {"rsu_id": RSU, "zenoh": {"connect": [endpoint]},
+                                    "source": {"exit_at_end": True}})
+    t = 1_700_000_000 * S
+    bad = LoopActuation.model_construct(sender_id="card", seq=0, sent_at_ns=-5, rsu_id=RSU, loop_id=MY_LOOPS[1],
+                                        on_time_ns=-5)
+    good = [actuation(MY_LOOPS[0], t), actuation(MY_LOOPS[2], t + S)]
+    source = ReplaySource("jsonl", [SourcedActuation("f:1", good[0]), SourcedActuation("f:2", bad),
+                                    SourcedActuation("f:3", good[1])], rsu_id=RSU, realtime=False)
+    daemon = RsuDaemon(settings, INDEX, MY_LOOPS, source)
+    router = start_router(endpoint)
+    result: list[int] = []
+    failure: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            result.append(daemon.run(threading.Event()))
+        except BaseException as exc:
+            failure.append(exc)
+
+    try:
+        with zenoh.open(client_config(endpoint)) as session, caplog.at_level(logging.WARNING, "rsu.daemon"):
+            listener = Listener(session)
+            thread = threading.Thread(target=run, daemon=True)
+            thread.start()
+            thread.join(timeout=20)  # exit_at_end: returns once the replay is delivered
+            got = listener.wait(2, timeout_s=5)
+    finally:
+        router.stop()
+    assert not failure, failure
+    assert result == [0]
+    assert [(r.msg.loop_id, r.msg.actuate_time_ns) for r in got] == [(MY_LOOPS[0], t), (MY_LOOPS[2], t + S)]
+    assert daemon.counters["rejected_calibration"] == 1 and daemon.counters["messages_sent"] == 2
+    [line] = [r.getMessage() for r in caplog.records if "[rejected_calibration]" in r.getMessage()]
+    assert line == (f"actuation of loop {MY_LOOPS[1]!r} at -5: no calibration: CalibrationMessage.actuate_time_ns: "
+                    "Input should be greater than or equal to 0 (got -5) [rejected_calibration]")
 
 
 # --- router outage -----------------------------------------------------------------------------------------------

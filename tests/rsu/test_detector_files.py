@@ -90,6 +90,49 @@ def test_sumo_instant_unreadable_files(tmp_path: Path) -> None:
         read_sumo_instant(tmp_path / "nope.xml", LOOP_RSU)
 
 
+def test_sumo_instant_times_beyond_int64_ns_are_bad_events(tmp_path: Path) -> None:
+    """``1e300`` s is finite but no nanosecond time; ``9.3e9`` s after epoch 0 is past the end of int64 ns."""
+    path = tmp_path / "inst.out.xml"
+    path.write_text('<instantE1>\n'
+                    '  <instantOut id="lp_e_link_0" time="1e300" state="enter" vehID="v0"/>\n'
+                    '  <instantOut id="lp_e_link_0" time="9300000000" state="enter" vehID="v1"/>\n'
+                    '  <instantOut id="lp_e_link_1" time="2.5" state="enter" vehID="v2"/>\n'
+                    '  <instantOut id="lp_e_link_1" time="1e300" state="leave" vehID="v2"/>\n'
+                    '  <instantOut id="lp_e_link_2" time="9223372036" state="enter" vehID="v3"/>\n'
+                    '</instantE1>\n')
+    acts, problems = read_sumo_instant(path, LOOP_RSU)
+    assert [(p.where, p.code) for p in problems] == [
+        (f"{path}:2", "bad_event"), (f"{path}:3", "bad_event"), (f"{path}:5", "bad_event")]
+    assert "time '1e300' s after the epoch 0 is beyond the int64 nanosecond range" in problems[0].message
+    # the leave was rejected, so v2's actuation has no off time; v3's is within the last second of int64 ns
+    assert [(a.actuation.loop_id, a.actuation.on_time_ns, a.actuation.off_time_ns) for a in acts] == [
+        ("lp_e_link_1", 2_500_000_000, None), ("lp_e_link_2", 9_223_372_036_000_000_000, None)]
+    _, problems = read_sumo_instant(path, LOOP_RSU, epoch_ns=T_NS)
+    assert len(problems) == 4  # 2.5 s after a 2023 epoch fits; 9.2e9 s after it does not
+
+
+def test_sumo_instant_event_rejected_by_the_protocol_is_one_line(tmp_path: Path) -> None:
+    """A vehicle on the loop for 4000 s: its occupancy is beyond the protocol's 3600 s; a one-line problem."""
+    path = tmp_path / "inst.out.xml"
+    path.write_text('<instantE1>\n'
+                    '  <instantOut id="lp_e_link_0" time="10" state="enter" vehID="v0"/>\n'
+                    '  <instantOut id="lp_e_link_0" time="4010" state="leave" vehID="v0"/>\n'
+                    '  <instantOut id="lp_e_link_1" time="11" state="enter" vehID="v1"/>\n'
+                    '</instantE1>\n')
+    acts, problems = read_sumo_instant(path, LOOP_RSU)
+    assert [a.actuation.loop_id for a in acts] == ["lp_e_link_1"]
+    [problem] = problems
+    assert (problem.where, problem.code) == (f"{path}:2", "bad_event")
+    assert problem.message == "LoopActuation.occupancy_s: Input should be less than or equal to 3600 (got 4000.0)"
+
+
+def test_sumo_instant_unknown_encoding_is_a_detector_file_error(tmp_path: Path) -> None:
+    path = tmp_path / "inst.out.xml"
+    path.write_text('<?xml version="1.0" encoding="klingon"?>\n<instantE1/>\n')
+    with pytest.raises(DetectorFileError, match=r"inst\.out\.xml:1: cannot read the XML: unknown encoding: klingon"):
+        read_sumo_instant(path, LOOP_RSU)
+
+
 # -- a real SUMO run -------------------------------------------------------------------------------------------------
 
 def _sumo_bin() -> Path | None:

@@ -54,6 +54,35 @@ def test_messages_in_time_order_numbered_per_rsu() -> None:
     assert only.skipped_other_rsu == 3 and [p.code for p in only.problems] == ["rejected"]
 
 
+def test_the_daemons_duplicate_rule_one_message_per_actuation() -> None:
+    """As the daemon's hygiene: the same actuation twice gives one message (the second reported ``duplicate``), the
+    same actuation again with the off time it lacked is an off update (no second message, not a problem)."""
+    first = _act("lp_e_link_0", T_NS)
+    with_off = first.model_copy(update={"off_time_ns": T_NS + 300_000_000, "occupancy_s": 0.3, "seq": 1})
+    other = _act("lp_e_link_1", T_NS)  # same on time, another loop: a vehicle of its own
+    later = _act("lp_e_link_0", T_NS + 1_000_000_000)
+    summary = RsuReplaySummary()
+    msgs = build_messages(INDEX, _sourced(first, first, with_off, other, with_off, later), summary=summary)
+    assert [(m.loop_id, m.actuate_time_ns, m.off_time_ns, m.seq) for m in msgs] == [
+        ("lp_e_link_0", T_NS, None, 0), ("lp_e_link_1", T_NS, None, 1), ("lp_e_link_0", T_NS + 10**9, None, 2)]
+    assert [(p.where, p.code) for p in summary.problems] == [("f:2", "duplicate"), ("f:5", "duplicate")]
+    assert summary.problems[0].message == f"actuation of loop 'lp_e_link_0' at {T_NS}: already seen at f:1"
+    assert summary.off_updates == 1 and summary.per_rsu == {"rsu_I1": 3}
+
+
+def test_an_actuation_that_gives_no_valid_message_is_one_skipped_input() -> None:
+    """on_time_ns fits int64, on_time + latency does not: that one is reported (one line, file:line), not fatal."""
+    acts = _sourced(_act("lp_e_link_0", T_NS), _act("lp_e_link_1", 9_223_372_036_854_775_800),
+                    _act("lp_e_link_2", T_NS + 1))
+    summary = RsuReplaySummary()
+    msgs = build_messages(INDEX, acts, summary=summary)
+    assert [m.loop_id for m in msgs] == ["lp_e_link_0", "lp_e_link_2"]
+    [problem] = summary.problems
+    assert (problem.where, problem.code) == ("f:2", "rejected")
+    assert problem.message == ("CalibrationMessage.sent_at_ns: Input should be less than or equal to "
+                               "9223372036854775807 (got 9223372036859775800)")
+
+
 def _rsu(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "rsu", *args], capture_output=True, text=True, cwd=REPO, timeout=60)
 
@@ -74,6 +103,35 @@ def test_cli_from_jsonl(tmp_path: Path) -> None:
     proc = _rsu("replay", "--actuations", str(src), "--out", str(out), "--rsu", "rsu_I2")
     assert proc.returncode == 0, proc.stderr
     assert [decode_calibration(line.encode()).loop_id for line in out.read_text().splitlines()] == ["lp_w_link_0"]
+
+
+def test_cli_keeps_the_good_actuations_of_a_mixed_file(tmp_path: Path) -> None:
+    src = tmp_path / "mixed.jsonl"
+    src.write_text("\n".join(encode(a).decode() for a in (
+        _act("lp_e_link_1", T_NS), _act("lp_e_link_0", 9_223_372_036_854_775_800), _act("lp_w_link_0", T_NS + 1),
+        _act("lp_w_link_0", T_NS + 1))) + "\n")
+    out = tmp_path / "out.jsonl"
+    proc = _rsu("replay", "--actuations", str(src), "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert (f"{src}:2: CalibrationMessage.sent_at_ns: Input should be less than or equal to 9223372036854775807 "
+            "(got 9223372036859775800) [rejected]") in proc.stderr
+    assert f"{src}:4: actuation of loop 'lp_w_link_0' at {T_NS + 1}: already seen at {src}:3 [duplicate]" in (
+        proc.stderr)
+    assert "4 actuations read, 2 skipped inputs" in proc.stderr
+    assert [decode_calibration(line.encode()).loop_id for line in out.read_text().splitlines()] == [
+        "lp_e_link_1", "lp_w_link_0"]
+
+
+@pytest.mark.parametrize("latency", ["inf", "-inf", "nan", "1e300", "3600000.5", "-1"])
+def test_cli_latency_must_be_finite_and_bounded(tmp_path: Path, latency: str) -> None:
+    src = tmp_path / "act.jsonl"
+    src.write_text(encode(_act("lp_e_link_1", T_NS)).decode() + "\n")
+    proc = _rsu("replay", "--actuations", str(src), "--out", str(tmp_path / "o.jsonl"), "--latency-ms", latency)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert f"error: --latency-ms: must be a finite number of milliseconds in [0, 3600000], got {float(latency)}\n" in (
+        proc.stderr)
 
 
 def test_cli_from_sumo_instant_output(tmp_path: Path) -> None:

@@ -17,11 +17,20 @@ from cvis.net import ZenohSettings, zenoh_config
 from cvis.pubsub import declare_publisher, is_matching
 from protocol.codec import encode
 from protocol.detector import LoopActuation
+from protocol.envelope import INT64_MAX
 from protocol.keys import DETECTOR_QOS, detector_key
 from road_db.formats.sumo import import_sumo
 from rsu.detector_files import SourcedActuation
 from rsu.settings import SourceSettings
-from rsu.sources import ReplaySource, SourceError, SourceEvent, TraciSource, ZenohFeedSource, open_source
+from rsu.sources import (
+    ReplaySource,
+    SourceError,
+    SourceEvent,
+    TraciSource,
+    ZenohFeedSource,
+    open_source,
+    sim_run_t0_ns,
+)
 from tests.conftest import free_tcp_port
 
 T_FILE = 1_600_000_000_000_000_000
@@ -91,6 +100,33 @@ def test_as_fast_as_possible_emits_everything_at_once_on_a_virtual_clock() -> No
     assert src.done
 
 
+@pytest.mark.parametrize("realtime", [True, False])
+def test_a_time_that_maps_outside_utc_ns_is_a_problem_event_and_the_replay_goes_on(realtime: bool) -> None:
+    """Epoch 0 with the file's time 0 at 5 s, at half speed: an actuation at 1 s maps to -8 s (before 1970); one
+    near the end of int64 maps beyond it. Each is a ``bad_time`` problem naming its line and field; the good ones
+    are replayed."""
+    src = ReplaySource("jsonl", items(
+        act("lp_e_link_0", 1 * S, 1 * S + 300 * MS),
+        act("lp_e_link_0", 6 * S, 6 * S + 300 * MS),
+        act("lp_e_link_1", 7 * S),
+        act("lp_e_link_1", INT64_MAX - S),
+    ), rsu_id="rsu_I1", realtime=realtime, speed=0.5, epoch_ns=0, file_t0_ns=5 * S)
+    src.start(None, 0)
+    events = drain(src, 10**20)  # in real time, everything due by then
+    problems = [e.problem for e in events if e.problem is not None]
+    assert [(p.where, p.code) for p in problems] == [("f:1", "bad_time"), ("f:4", "bad_time")]
+    assert "\n" not in problems[0].message
+    assert "on the epoch 0 (file time 5000000000, speed 0.5)" in problems[0].message
+    assert problems[0].message.endswith(
+        "LoopActuation.on_time_ns: -8000000000 is not a UTC ns time (0 to 9223372036854775807)")
+    assert "LoopActuation.on_time_ns: 184467440617095516" in problems[1].message  # ~ 2 * (INT64_MAX - 6 s)
+    assert problems[1].message.endswith("is not a UTC ns time (0 to 9223372036854775807)")
+    good = [e.actuation for e in events if e.actuation is not None]
+    assert [(a.loop_id, a.on_time_ns, a.off_time_ns, a.sent_at_ns) for a in good] == [
+        ("lp_e_link_0", 2 * S, 2 * S + 600 * MS, 2 * S), ("lp_e_link_1", 4 * S, None, 4 * S)]
+    assert src.done
+
+
 def test_file_problems_come_first_as_problem_events(tmp_path: Path) -> None:
     path = tmp_path / "acts.jsonl"
     path.write_bytes(encode(act("lp_e_link_0", T_FILE)) + b"\n{not json\n")
@@ -140,6 +176,35 @@ def test_unreadable_inputs_are_source_errors(tmp_path: Path) -> None:
     (tmp_path / "summary.json").write_text('{"t0_ns": "soon"}')
     with pytest.raises(SourceError, match="t0_ns must be an integer"):
         open_source(SourceSettings(kind="sim", path=tmp_path), rsu_id="rsu_I1", loop_rsu=LOOP_RSU, owned_loops=[])
+
+
+@pytest.mark.parametrize(("summary", "message"), [
+    ("[]", "not a sim run summary (a JSON object with t0_ns), got a JSON list"),
+    ('"t0"', "got a JSON str"),
+    ('{"t0_ns": true}', "t0_ns must be an integer in [0, 9223372036854775807] (UTC ns), got True"),
+    ('{"t0_ns": false}', "got False"),
+    ('{"t0_ns": 1e18}', "got 1e+18"),
+    ('{"t0_ns": -1}', "got -1"),
+    ('{"t0_ns": 9223372036854775808}', "got 9223372036854775808"),
+    ('{"t0_ns": ' + "1" * 5000 + "}", "cannot read t0_ns"),
+    (b"\xff{}", "cannot read t0_ns"),
+])
+def test_a_bad_sim_summary_is_a_clear_source_error(tmp_path: Path, summary: str | bytes, message: str) -> None:
+    path = tmp_path / "summary.json"
+    if isinstance(summary, bytes):
+        path.write_bytes(summary)
+    else:
+        path.write_text(summary)
+    with pytest.raises(SourceError) as err:
+        sim_run_t0_ns(tmp_path)
+    assert str(err.value).startswith(f"{path}: ") and message in str(err.value)
+
+
+def test_a_good_sim_summary_gives_its_t0(tmp_path: Path) -> None:
+    (tmp_path / "summary.json").write_text('{"t0_ns": 0}')
+    assert sim_run_t0_ns(tmp_path) == 0
+    (tmp_path / "summary.json").write_text(json.dumps({"t0_ns": INT64_MAX}))
+    assert sim_run_t0_ns(tmp_path) == INT64_MAX
 
 
 # --- the zenoh feed, through a real router ---------------------------------------------------------------------
@@ -281,3 +346,38 @@ def test_traci_source_reads_a_running_sumos_induction_loops(sumo_world: Path) ->
     assert [a.on_time_ns for a in offs] == ons
     assert all(0.2 < (a.occupancy_s or 0) < 0.6 for a in offs)  # 7 m (car + loop) at ~14 m/s
     assert {a.loop_id for a in acts} == {"loopA"} and {a.rsu_id for a in acts} == {loop.rsu_id}
+
+
+@pytest.mark.sumo
+def test_traci_vehicles_whose_times_map_beyond_int64_are_problem_events(sumo_world: Path) -> None:
+    """An epoch 5 s before the end of int64 ns: the vehicles over the loop before SUMO time 5 s (at 1.70 s and 3.91 s)
+    are actuations, the later ones (5.77 s, ...) ``bad_time`` problems; the source runs SUMO to its end."""
+    db = import_sumo(sumo_world / "grid.net.xml", sumo_world / "det.add.xml")
+    loop = next(lp for lp in db.loops if lp.id == "loopA")
+    port = free_tcp_port()
+    sumo = start_sumo(sumo_world, port)
+    epoch = INT64_MAX - 5 * S
+    src = TraciSource("127.0.0.1", port, ["loopA"], rsu_id=loop.rsu_id, realtime=False, epoch_ns=epoch)
+    events: list[SourceEvent] = []
+    try:
+        src.start(None, epoch)
+        deadline = time.monotonic() + 30
+        while not src.done and time.monotonic() < deadline:
+            events += src.poll(epoch)
+    finally:
+        src.close()
+        rc = sumo.wait(timeout=30)
+    assert rc == 0 and src.done
+    truth = [float(e.attrib["time"]) for e in ET.parse(sumo_world / "inst.out.xml").getroot().iter("instantOut")
+             if e.attrib["state"] == "enter"]
+    assert len(truth) == 5 and truth[1] < 4.5 < 5.5 < truth[2]
+    ons = [e.actuation.on_time_ns for e in events if e.actuation is not None and e.actuation.off_time_ns is None]
+    assert len(ons) == 2
+    for on_ns, t_s in zip(ons, truth[:2], strict=True):
+        assert abs((on_ns - epoch) / 1e9 - t_s) < 0.006
+    problems = [e.problem for e in events if e.problem is not None]
+    assert len(problems) >= 3  # the three later vehicles (and their off updates)
+    assert {(p.where, p.code) for p in problems} == {("traci:loopA", "bad_time")}
+    assert "LoopActuation.on_time_ns: " in problems[0].message
+    assert "is not a UTC ns time (0 to 9223372036854775807)" in problems[0].message
+    assert "vehicle entering at SUMO time 5.8" in problems[0].message
