@@ -18,7 +18,11 @@ time. ``realtime``: a frame is sent once the clock (``clock_ns``, UTC ns; inject
 thread feed waits for each frame (an ``Event.wait``, so :meth:`CanLogFeed.stop` ends it at once), the hub sends at
 each pump every frame due by then -- and counted ``feed_late_frames`` when sent more than ``late_after_ns`` after
 it; otherwise the log is sent as fast as the bus takes it. Error frames in the log are skipped; a frame the bus
-refuses is counted and the feed goes on; a log that cannot be read stops its feed (``error``), never the host.
+refuses is counted and the feed goes on. A line of a candump log that is not a frame (garbage, a byte that is not
+UTF-8, a timestamp beyond the int64 ns range) is skipped and counted ``feed_bad_lines`` -- the frames after it are
+replayed -- and ``error`` keeps the first such problem (file and line) for the logs; a log of another format whose
+reader fails part-way (python-can's readers cannot go on after an error) ends its feed there, counted
+``feed_read_errors`` (``error`` then says why). Never an exception into the host.
 
 Reading: candump ``.log`` files (what the sim writes) are parsed here, exactly to the nanosecond, classic data
 frames on a fast path and any other line (remote, error, CAN FD) by python-can's own reader; other formats go
@@ -33,6 +37,7 @@ import io
 import itertools
 import json
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -42,7 +47,7 @@ from typing import Any, Protocol
 import can
 from can.io.canutils import CanutilsLogReader
 
-from obu.can.source import open_log_reader
+from obu.can.source import MAX_LOG_T_NS, _exc_text, log_format_problem, open_log_reader
 
 __all__ = ["CanLogFeed", "FeedError", "FeedHub", "FeedOpener", "HubFeed", "LogFeed", "first_frame_t_ns",
            "iter_log_frames", "log_offset_ns", "open_log_feed", "sim_run_t0_ns"]
@@ -50,7 +55,12 @@ __all__ = ["CanLogFeed", "FeedError", "FeedHub", "FeedOpener", "HubFeed", "LogFe
 logger = logging.getLogger(__name__)
 
 _CAN_ERR_FLAG = 0x20000000
-_COUNTERS = ("feed_frames_sent", "feed_send_errors", "feed_late_frames", "feed_late_max_us")
+_COUNTERS = ("feed_frames_sent", "feed_send_errors", "feed_late_frames", "feed_late_max_us", "feed_bad_lines",
+             "feed_read_errors")
+_LOG_BAD_LINES = 5
+"""Bad lines logged (warning) per feed; the others are only counted."""
+BadLineHandler = Callable[[str], None]
+"""Told each bad line of a log (a message naming the file and the line) when the reader skips it."""
 
 
 class FeedError(ValueError):
@@ -105,7 +115,7 @@ _SKIP = (-1, None)
 def _candump_fields(parts: list[str]) -> tuple[int, int, bool, bool, str] | None:
     """The fast path of a split candump line: ``(log time ns, ID, extended, received, hex payload)`` of a classic data
     frame with a plain timestamp; None for any other line (remote, error and FD frames, odd timestamps: python-can's
-    reader reads those). Raises ValueError for an ID that is not hex."""
+    reader reads those). Raises ValueError for an ID that is not hex or a time beyond int64 ns."""
     if len(parts) not in (3, 4) or parts[0][:1] != "(" or parts[0][-1:] != ")":
         return None
     can_id, _, data = parts[2].partition("#")
@@ -115,8 +125,10 @@ def _candump_fields(parts: list[str]) -> tuple[int, int, bool, bool, str] | None
     ident = int(can_id, 16)
     if ident & _CAN_ERR_FLAG:
         return None
-    return (int(sec) * 1_000_000_000 + int(frac.ljust(9, "0")[:9] or "0"), ident, len(can_id) > 3,
-            len(parts) == 3 or parts[3].lower() == "r", data)
+    t_ns = int(sec) * 1_000_000_000 + int(frac.ljust(9, "0")[:9] or "0")
+    if t_ns >= MAX_LOG_T_NS:
+        raise ValueError(f"timestamp {parts[0]} is beyond the int64 ns range")
+    return (t_ns, ident, len(can_id) > 3, len(parts) == 3 or parts[3].lower() == "r", data)
 
 
 def _candump_line(line: str, wanted: frozenset[int] | None = None) -> tuple[int, can.Message | None] | None:
@@ -134,28 +146,47 @@ def _candump_line(line: str, wanted: frozenset[int] | None = None) -> tuple[int,
         return t_ns, _Frame(timestamp=0.0, arbitration_id=ident, is_extended_id=extended, data=payload,
                             dlc=len(payload), is_rx=rx)
     for msg in CanutilsLogReader(io.StringIO(line)):  # remote, error and FD frames, odd timestamps: python-can's
+        t_ns = _checked_t_ns(msg.timestamp, parts[0])
         if wanted is not None and not msg.is_error_frame and msg.arbitration_id not in wanted:
             return _SKIP
-        return round(msg.timestamp * 1e9), _frame_of(msg)
+        return t_ns, _frame_of(msg)
     return None
 
 
+def _checked_t_ns(timestamp: float, text: object) -> int:
+    """A reader's timestamp (s) in ns; ValueError unless it is finite and in 0 .. int64 ns."""
+    if not (math.isfinite(timestamp) and 0.0 <= timestamp * 1e9 < MAX_LOG_T_NS):
+        raise ValueError(f"timestamp {text} is not within 0 .. the int64 ns range")
+    return round(timestamp * 1e9)
+
+
+def _bad_line(path: Path, n: int, line: str, exc: Exception) -> str:
+    return f"{path}:{n}: not a candump frame: {line.strip()[:80]!r} ({exc})"
+
+
 def iter_log_frames(path: str | Path, *, wanted_ids: frozenset[int] | None = None,
-                    skipped: dict[str, int] | None = None) -> Iterator[tuple[int, can.Message]]:
+                    skipped: dict[str, int] | None = None,
+                    on_bad_line: BadLineHandler | None = None) -> Iterator[tuple[int, can.Message]]:
     """``(log time ns, frame)`` of every frame of a log, in file order (module docstring). With ``wanted_ids`` only
     the data frames of those IDs (and error frames) are yielded, the others counted in
-    ``skipped["feed_frames_filtered"]`` when given. Raises ``ValueError`` (or python-can's errors) for a line it
-    cannot read, :class:`FeedError` for a missing file."""
+    ``skipped["feed_frames_filtered"]`` when given. A candump line that is not a frame raises ``ValueError`` naming
+    the file and the line -- or, with ``on_bad_line``, is passed to it as that message and skipped. Any other
+    format's reader failing raises ``ValueError`` naming the file (it cannot go on); a missing file is a
+    :class:`FeedError`."""
     path = Path(path)
     if not path.is_file():
         raise FeedError(f"CAN log {path}: no such file")
     if path.suffix.lower() == ".log":
-        with path.open(encoding="utf-8") as f:
+        # surrogateescape: a byte that is not UTF-8 spoils its line (which is then not a frame), not the file
+        with path.open(encoding="utf-8", errors="surrogateescape") as f:
             for n, line in enumerate(f, 1):
                 try:
                     frame = _candump_line(line, wanted_ids)
-                except (ValueError, IndexError) as exc:
-                    raise ValueError(f"{path}:{n}: not a candump frame: {line.strip()[:80]!r} ({exc})") from None
+                except Exception as exc:  # python-can's parser raises more than ValueError for some lines
+                    if on_bad_line is None:
+                        raise ValueError(_bad_line(path, n, line, exc)) from None
+                    on_bad_line(_bad_line(path, n, line, exc))
+                    continue
                 if frame is None:
                     continue
                 t_ns, msg = frame
@@ -165,13 +196,22 @@ def iter_log_frames(path: str | Path, *, wanted_ids: frozenset[int] | None = Non
                     continue
                 yield t_ns, msg
         return
-    with open_log_reader(path) as reader:
-        for msg in reader:
-            if wanted_ids is not None and not msg.is_error_frame and msg.arbitration_id not in wanted_ids:
-                if skipped is not None:
-                    skipped["feed_frames_filtered"] += 1
-                continue
-            yield round(msg.timestamp * 1e9), _frame_of(msg)
+    problem = log_format_problem(path)
+    if problem is not None:
+        raise ValueError(f"CAN log {path}: {problem}")
+    count = 0
+    try:
+        with open_log_reader(path) as reader:
+            for msg in reader:
+                t_ns = _checked_t_ns(msg.timestamp, msg.timestamp)
+                count += 1
+                if wanted_ids is not None and not msg.is_error_frame and msg.arbitration_id not in wanted_ids:
+                    if skipped is not None:
+                        skipped["feed_frames_filtered"] += 1
+                    continue
+                yield t_ns, _frame_of(msg)
+    except Exception as exc:  # python-can's readers raise many kinds of errors for a bad file
+        raise ValueError(f"CAN log {path}: cannot read on after {count} frames: {_exc_text(exc)}") from exc
 
 
 def first_frame_t_ns(path: str | Path) -> int:
@@ -180,10 +220,12 @@ def first_frame_t_ns(path: str | Path) -> int:
     if not path.is_file():
         raise FeedError(f"CAN log {path}: no such file")
     try:
-        for t_ns, _ in iter_log_frames(path):
+        for t_ns, _ in iter_log_frames(path, on_bad_line=lambda _problem: None):  # the replay skips them too
             return t_ns
     except Exception as exc:  # python-can's readers raise many kinds of errors for a bad file
-        raise FeedError(f"CAN log {path}: cannot read: {exc}") from exc
+        said = str(exc)
+        raise FeedError(said if said.startswith(f"CAN log {path}:") else f"CAN log {path}: cannot read: {exc}") \
+            from exc
     raise FeedError(f"CAN log {path}: no frames")
 
 
@@ -215,6 +257,25 @@ def _send(bus: can.BusABC, msg: can.Message, t_ns: int, channel: str, counters: 
     counters["feed_frames_sent"] += 1
 
 
+class _BadLines:
+    """A feed's :data:`BadLineHandler`: counts ``feed_bad_lines``, keeps the first problem as the feed's ``error``
+    and logs the first :data:`_LOG_BAD_LINES`."""
+
+    __slots__ = ("feed",)
+
+    def __init__(self, feed: CanLogFeed | HubFeed) -> None:
+        self.feed = feed
+
+    def __call__(self, problem: str) -> None:
+        feed = self.feed
+        n = feed.counters["feed_bad_lines"] = feed.counters["feed_bad_lines"] + 1
+        if feed.error is None:
+            feed.error = problem
+        if n <= _LOG_BAD_LINES:
+            more = " (further bad lines are only counted: feed_bad_lines)" if n == _LOG_BAD_LINES else ""
+            logger.warning("CAN feed of %s: line skipped: %s%s", feed.path, problem, more)
+
+
 def _late(counters: dict[str, int], late_ns: int, late_after_ns: int) -> None:
     if late_ns > late_after_ns:
         counters["feed_late_frames"] += 1
@@ -226,7 +287,9 @@ class CanLogFeed:
     """Replays ``path`` onto the ``virtual`` python-can channel ``channel`` (module docstring), in its own thread.
 
     Open the receiving bus before :meth:`start` (a virtual channel delivers only to buses already on it).
-    Counters: ``feed_frames_sent``, ``feed_send_errors``, ``feed_late_frames``, ``feed_late_max_us``.
+    Counters: ``feed_frames_sent``, ``feed_send_errors``, ``feed_late_frames``, ``feed_late_max_us``,
+    ``feed_bad_lines`` (skipped), ``feed_read_errors`` (the log could not be read on: the feed ended there).
+    ``error``: the first bad line, or why the feed ended early.
     """
 
     def __init__(
@@ -276,6 +339,7 @@ class CanLogFeed:
                 self._send_all(bus)
         except Exception as exc:  # a broken log must stop the feed, not the daemon
             self.error = f"{type(exc).__name__}: {exc}"
+            self.counters["feed_read_errors"] += 1
             logger.error("CAN feed of %s stopped: %s", self.path, self.error)
         finally:
             self._done.set()
@@ -283,7 +347,7 @@ class CanLogFeed:
 
     def _send_all(self, bus: can.BusABC) -> None:
         counters = self.counters
-        for log_t_ns, msg in iter_log_frames(self.path):
+        for log_t_ns, msg in iter_log_frames(self.path, on_bad_line=_BadLines(self)):
             if self._stop.is_set():
                 return
             if msg.is_error_frame:
@@ -366,7 +430,7 @@ class HubFeed:
         self._started = True
         try:
             self._bus = can.Bus(interface="virtual", channel=self.channel, preserve_timestamps=True)
-            self._frames = iter_log_frames(self.path)
+            self._frames = iter_log_frames(self.path, on_bad_line=_BadLines(self))
         except Exception as exc:
             self._fail(exc)
             return
@@ -383,6 +447,7 @@ class HubFeed:
                 if not msg.is_error_frame:
                     return log_t_ns + self.offset_ns, msg
         except Exception as exc:  # a broken log must stop this feed, not the host
+            self.counters["feed_read_errors"] += 1
             self._fail(exc)
             return None
         self.stop()
@@ -397,7 +462,7 @@ class HubFeed:
         self.unread += 1
 
     def _fail(self, exc: Exception) -> None:
-        self.error = f"{type(exc).__name__}: {exc}"
+        self.error = f"{type(exc).__name__}: {exc}"  # why it ended: over a bad line's
         logger.error("CAN feed of %s stopped: %s", self.path, self.error)
         self.stop()
 

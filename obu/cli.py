@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -11,6 +11,9 @@ from cvis.errors import CliError
 from cvis.heap import freeze_startup_heap
 from obu.association import AcquireMode
 from obu.tracker import Method
+
+if TYPE_CHECKING:
+    from obu.can_feed import LogFeed
 
 app = typer.Typer(no_args_is_help=True, help="The onboard unit: lane-level positions from CAN and calibrations.")
 
@@ -41,10 +44,14 @@ def replay(
     start_lane: Annotated[str | None, typer.Option("--start-lane", help="lane of the first loop")] = None,
     latency_ms: Annotated[float, typer.Option("--latency-ms", min=0.0, help="added to each sent_at_ns")] = 0.0,
 ) -> None:
-    """Replay a CAN log and calibration messages through the OBU core; write PositionReports (JSON Lines)."""
+    """Replay a CAN log and calibration messages through the OBU core; write PositionReports (JSON Lines).
+
+    A CAN log line that is not a frame is skipped, each named (file:line) on stderr and counted in the summary; a
+    log that cannot be read, or holds no frame the profile decodes, is an error (exit 2, no output written)."""
     from obu.association import AssociationConfig
+    from obu.can.source import LogReadError
     from obu.profile import find_profile
-    from obu.replay import replay_files
+    from obu.replay import MAX_CAN_PROBLEMS, ReplayError, replay_files
     from obu.tracker import Tracker, TrackerConfig
     from protocol.ids import check_id
     from road_db import default_db_path
@@ -71,8 +78,16 @@ def replay(
     config = TrackerConfig(association=AssociationConfig(acquire=mode, start_section_id=start_section,
                                                          start_lane_id=start_lane))
     tracker = Tracker(index, vehicle, method=method, vehicle_id=vehicle_id, config=config)
-    summary = replay_files(vehicle, can_log, tracker, calibrations, out, rate_hz=rate_hz,
-                           latency_ns=round(latency_ms * 1e6))
+    try:
+        summary = replay_files(vehicle, can_log, tracker, calibrations, out, rate_hz=rate_hz,
+                               latency_ns=round(latency_ms * 1e6))
+    except (LogReadError, ReplayError) as exc:
+        raise CliError(str(exc)) from None
+    for problem in summary.can_problems:
+        typer.echo(f"warning: {problem} (skipped)", err=True)
+    if summary.can_bad_lines > MAX_CAN_PROBLEMS:
+        typer.echo(f"warning: CAN log {can_log}: {summary.can_bad_lines - MAX_CAN_PROBLEMS} more bad lines skipped",
+                   err=True)
     for bad in summary.bad_lines:
         typer.echo(f"{calibrations}:{bad.line_no}: {bad.message}", err=True)
     c = summary.tracker
@@ -86,6 +101,8 @@ def replay(
     reasons = sorted((k, v) for k, v in c.items() if "." in k)
     if reasons:
         typer.echo("  decisions: " + ", ".join(f"{k} {v}" for k, v in reasons), err=True)
+    if summary.can_bad_lines:
+        typer.echo(f"  CAN log {can_log}: {summary.can_bad_lines} bad lines skipped", err=True)
 
 
 def _pose_overrides(text: str | None) -> dict[str, float]:
@@ -102,6 +119,18 @@ def _pose_overrides(text: str | None) -> dict[str, float]:
     if len(values) != 3 or not all(math.isfinite(v) for v in values):
         raise CliError(f"--start-pose {text!r}: expected X,Y,HEADING_DEG (three numbers: m, m, deg)")
     return {"x_m": values[0], "y_m": values[1], "heading_deg": values[2]}
+
+
+def _warn_bad_log(feed: LogFeed | None) -> None:
+    """At exit: what of the replayed CAN log was skipped or could not be read (the heartbeat counted it too)."""
+    if feed is None:
+        return
+    bad, failed = feed.counters.get("feed_bad_lines", 0), feed.counters.get("feed_read_errors", 0)
+    if bad:
+        first = "" if failed else f" (the first: {feed.error})"
+        typer.echo(f"warning: CAN log: {bad} bad lines skipped{first}", err=True)
+    if failed:
+        typer.echo(f"warning: CAN log: the replay ended early: {feed.error}", err=True)
 
 
 @app.command("run")
@@ -195,7 +224,9 @@ def run(
         if session is None:
             raise typer.Exit(0)
         with session:
-            rc = ObuDaemon(settings, session, index, vehicle).run(stop, on_ready=ready)
+            daemon = ObuDaemon(settings, session, index, vehicle)
+            rc = daemon.run(stop, on_ready=ready)
+        _warn_bad_log(daemon.feed)
     except DaemonError as exc:
         raise CliError(f"{where}: {exc}", exit_code=1) from None
     finally:

@@ -525,8 +525,14 @@ class ObuDaemon:
                 self.counters["latest_queries"] += 1
 
     def _save_state(self, *, final: bool) -> None:
+        """Offer the learned parameters to the state file (``final``: at close). Nothing is written before the
+        first CAN sample was processed: until then nothing was learned, and a daemon that failed to start (a bus
+        that does not open) must not replace the file with the defaults. A file that is another vehicle's (or
+        unreadable, of another version) is never replaced either (:class:`obu.state_file.StateKeeper`)."""
         if self.state is None or self.tracker.method is Method.PAPER:
             return  # the paper's method learns nothing: keep the file of the last 'ours' trip
+        if not self._any_sample:
+            return
         params = self.tracker.learned()
         if final:
             self.state.close(params, self._mono(), self._clock_ns())

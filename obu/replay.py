@@ -3,7 +3,11 @@
 ``cvis obu replay`` wires exactly the :class:`obu.tracker.Tracker` the daemon runs to files, so what is evaluated
 is what runs on the road.
 
-* CAN: :func:`obu.can.source.iter_log_samples` (as fast as the file reads; frame times as recorded).
+* CAN: :func:`obu.can.source.iter_log_samples` (as fast as the file reads; frame times as recorded). A candump
+  line that is not a frame is skipped and counted (``ReplaySummary.can_bad_lines``, the first
+  :data:`MAX_CAN_PROBLEMS` kept with file and line), as the daemon's replay counts ``feed_bad_lines``; a log that
+  cannot be read on (another format's reader failing) raises :class:`obu.can.source.LogReadError`, and a log with
+  no frame or none the profile decodes into a sample :class:`ReplayError`: there is nothing to replay.
 * Calibrations: one :class:`protocol.calibration.CalibrationMessage` JSON object per line, as on the wire
   (:func:`protocol.codec.decode_calibration`); blank lines are skipped; a bad line is counted and reported with its
   line number, never fatal. The file may hold messages caused by other vehicles: the tracker's association decides.
@@ -12,14 +16,17 @@ is what runs on the road.
   message delivered at the same nanosecond as a sample is handled after it.
 * Reports: one every ``1 / rate_hz`` seconds on the grid of multiples of the period (UTC ns), from the first sample
   to the last, each made after every input up to its time. At the end the tracker decides the messages still
-  queued (their outcomes are counted in the summary).
+  queued (their outcomes are counted in the summary). They are written to a temporary file beside ``out_path``,
+  renamed over it at the end: a replay that fails leaves no partial output (and an older file as it was).
 
 :func:`run_replay` is the pure merge (an iterator of reports); :func:`replay_files` adds the file I/O.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,9 +41,17 @@ from protocol.codec import decode_calibration, encode
 from protocol.errors import ProtocolError
 from protocol.position import PositionReport
 
-__all__ = ["BadLine", "ReplaySummary", "read_calibrations", "replay_files", "run_replay"]
+__all__ = ["MAX_CAN_PROBLEMS", "BadLine", "ReplayError", "ReplaySummary", "read_calibrations", "replay_files",
+           "run_replay"]
 
 logger = logging.getLogger(__name__)
+
+MAX_CAN_PROBLEMS = 20
+"""Bad CAN lines kept (with file and line) in a summary; the others are only counted."""
+
+
+class ReplayError(ValueError):
+    """The replay cannot be done: the message names the file and the problem."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,6 +72,10 @@ class ReplaySummary:
     reports_written: int = 0
     tracker: dict[str, int] = field(default_factory=dict)
     decoder: dict[str, int] = field(default_factory=dict)
+    can_bad_lines: int = 0
+    """Lines of the CAN log skipped as not frames."""
+    can_problems: list[str] = field(default_factory=list)
+    """The first :data:`MAX_CAN_PROBLEMS` of them (file, line and why)."""
 
 
 def read_calibrations(path: str | Path) -> tuple[list[CalibrationMessage], list[BadLine]]:
@@ -139,22 +158,56 @@ def replay_files(
     rate_hz: float = 10.0,
     latency_ns: int = 0,
 ) -> ReplaySummary:
-    """Replay a CAN log and a calibration file through ``tracker``, writing the reports as JSON Lines."""
+    """Replay a CAN log and a calibration file through ``tracker``, writing the reports as JSON Lines (module
+    docstring). Raises :class:`ReplayError` for a CAN log that cannot be read or gives no sample."""
     summary = ReplaySummary()
     msgs: list[CalibrationMessage] = []
     if calibrations_path is not None:
         msgs, summary.bad_lines = read_calibrations(calibrations_path)
     summary.calibrations_read = len(msgs)
     decoder = FrameDecoder(profile)
-    samples = iter_log_samples(profile, can_path, decoder=decoder)
-    with Path(out_path).open("wb") as out:
-        for report in run_replay(tracker, samples, msgs, rate_hz=rate_hz, latency_ns=latency_ns):
-            out.write(encode(report))
-            out.write(b"\n")
-            summary.reports_written += 1
+
+    def bad_can_line(problem: str) -> None:
+        summary.can_bad_lines += 1
+        if len(summary.can_problems) < MAX_CAN_PROBLEMS:
+            summary.can_problems.append(problem)
+
+    samples = iter_log_samples(profile, can_path, decoder=decoder, on_bad_line=bad_can_line)
+    out_path = Path(out_path)
+    # a regular file (or none yet) is written beside and renamed; /dev/stdout, a FIFO or a symlink is written as is
+    direct = out_path.is_symlink() or (out_path.exists() and not out_path.is_file())
+    tmp = out_path if direct else out_path.with_name(f".{out_path.name}.{os.getpid()}.tmp")
+    try:
+        with tmp.open("wb") as out:
+            for report in run_replay(tracker, samples, msgs, rate_hz=rate_hz, latency_ns=latency_ns):
+                out.write(encode(report))
+                out.write(b"\n")
+                summary.reports_written += 1
+        _check_samples(profile, can_path, decoder, summary)
+        if not direct:
+            os.replace(tmp, out_path)
+    except BaseException:
+        if not direct:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+        raise
     tracker.drain_outcomes()
     summary.samples = tracker.counters["samples"]
     summary.tracker = dict(tracker.counters)
     summary.decoder = dict(decoder.counters)
     logger.info("replay of %s: %s", can_path, summary.tracker)
     return summary
+
+
+def _check_samples(profile: VehicleProfile, can_path: str | Path, decoder: FrameDecoder,
+                   summary: ReplaySummary) -> None:
+    """A replay of a log without a sample is an error (nothing was replayed), naming why."""
+    c = decoder.counters
+    if c["samples"] > 0:
+        return
+    bad = f" ({summary.can_bad_lines} bad lines skipped)" if summary.can_bad_lines else ""
+    if c["frames_seen"] == 0:
+        raise ReplayError(f"CAN log {can_path}: no CAN frames{bad}")
+    ids = ", ".join(f"0x{i:X}" for i in sorted(decoder.frame_ids))
+    raise ReplayError(f"CAN log {can_path}: none of its {c['frames_seen']} frames gave a motion sample of profile "
+                      f"{profile.name} (it reads the IDs {ids}; {c['decoded']} decoded){bad}")

@@ -21,9 +21,12 @@ Feed interface (:class:`obu.can_feed.LogFeed`): :meth:`start` (nothing is receiv
 :attr:`done` (the whole log delivered, stopped, or failed), :attr:`error` and the counters of
 :class:`obu.can_feed.CanLogFeed` -- ``feed_frames_sent`` (received), ``feed_send_errors`` (always 0),
 ``feed_late_frames`` (received more than ``late_after_ns`` after their time: a reader falling behind),
-``feed_late_max_us`` -- plus ``feed_frames_filtered`` (skipped by the ID filter). A log that cannot be read to its
-end is replayed up to the bad line, which then ends the feed (``error``, logged), and the bus stays silent: it never
-raises into the reader.
+``feed_late_max_us`` -- plus ``feed_frames_filtered`` (skipped by the ID filter). A candump line that is not a frame
+is skipped and counted ``feed_bad_lines`` (known at :meth:`start`, when the log is read; ``error`` keeps the first,
+with file and line, and the first few are logged) and the frames after it are replayed, as
+:class:`obu.can_feed.CanLogFeed` does. A log that cannot be read on (another format's reader failing) is replayed up
+to the failure, which then ends the feed (``feed_read_errors``, ``error``, logged), and the bus stays silent: it
+never raises into the reader.
 
 Registered with python-can as the interface ``cvis_replay`` (``can.Bus(interface="cvis_replay", channel=LOG)``).
 """
@@ -85,8 +88,8 @@ class ReplayBus(can.BusABC):
         self._late_after_ns = late_after_ns
         self.error: str | None = None
         self.counters: dict[str, int] = dict.fromkeys(
-            ("feed_frames_sent", "feed_send_errors", "feed_late_frames", "feed_late_max_us", "feed_frames_filtered"),
-            0)
+            ("feed_frames_sent", "feed_send_errors", "feed_late_frames", "feed_late_max_us", "feed_frames_filtered",
+             "feed_bad_lines", "feed_read_errors"), 0)
         self._wanted: frozenset[int] | None = None
         self._table: FrameTable | None = None
         self._i = 0  # the next frame of the table
@@ -175,11 +178,20 @@ class ReplayBus(can.BusABC):
             raise RuntimeError("ReplayBus.start called twice")
         self._started = True
         try:
-            table = load_frame_table(self.path, self._wanted)
+            table = load_frame_table(self.path, self._wanted, skip_bad_lines=True)
         except Exception as exc:
+            self.counters["feed_read_errors"] += 1
             self._fail(f"{type(exc).__name__}: {exc}")
             return
         self.counters["feed_frames_filtered"] += table.filtered
+        if table.bad_lines:
+            self.counters["feed_bad_lines"] += table.bad_lines
+            self.error = table.bad_line_examples[0]
+            for problem in table.bad_line_examples:
+                logger.warning("CAN replay of %s: line skipped: %s", self.path, problem)
+            if table.bad_lines > len(table.bad_line_examples):
+                logger.warning("CAN replay of %s: %d bad lines skipped in all (feed_bad_lines)", self.path,
+                               table.bad_lines)
         if len(table):
             self._table = table
         else:
@@ -224,6 +236,7 @@ class ReplayBus(can.BusABC):
     def _end(self, table: FrameTable) -> None:
         """The table's last frame was taken: a broken log fails here (as far as it could be read), else done."""
         if table.error is not None:
+            self.counters["feed_read_errors"] += 1
             self._fail(table.error)
         else:
             self.stop()

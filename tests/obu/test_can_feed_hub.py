@@ -12,7 +12,7 @@ import pytest
 import zenoh
 
 from cvis.net import ZenohSettings, zenoh_config
-from obu.can_feed import FeedHub, iter_log_frames
+from obu.can_feed import FeedHub, first_frame_t_ns, iter_log_frames
 from obu.daemon import ObuDaemon
 from obu.settings import load_resources, load_settings
 from tests.conftest import free_tcp_port
@@ -145,3 +145,54 @@ def test_polling_obus_fed_by_one_hub_read_only_their_own_frames(tmp_path: Path) 
             hub.close()
     assert hub.done
     check_polled_counters(counters)
+
+
+_SPOILED = (b"(1700000000.000000) can0 100#01\n"
+            b"not a frame at all\n"
+            b"(1700000000.010000) can0 100#\xff\xfe\n"  # bytes that are not UTF-8
+            b"(1700000000.020000) can0 100#02\n"
+            b"(99999999999.000000) can0 100#03\n"  # beyond int64 ns
+            b"(1700000000.030000) can0 1G0#04\n"
+            b"(1700000000.040000) can0 100#05\n")
+
+
+def test_the_reader_skips_and_tells_bad_lines_when_asked(tmp_path: Path) -> None:
+    path = tmp_path / "s.log"
+    path.write_bytes(_SPOILED)
+    told: list[str] = []
+    frames = list(iter_log_frames(path, on_bad_line=told.append))
+    assert [m.data[0] for _, m in frames] == [1, 2, 5]
+    assert [t.split(": not a candump frame")[0] for t in told] == [f"{path}:{n}" for n in (2, 3, 5, 6)]
+    with pytest.raises(ValueError, match=r"s.log:2: not a candump frame"):  # not asked: the first one raises
+        list(iter_log_frames(path))
+    late_start = tmp_path / "late.log"
+    late_start.write_bytes(_SPOILED[_SPOILED.index(b"not a frame"):])
+    assert first_frame_t_ns(late_start) == 1_700_000_000_020_000_000  # where a replay of it starts
+
+
+def test_both_feeders_skip_bad_lines_count_them_and_send_the_frames_after(tmp_path: Path) -> None:
+    from obu.can_feed import CanLogFeed
+
+    path = tmp_path / "s.log"
+    path.write_bytes(_SPOILED)
+    port = free_tcp_port()
+    hub = FeedHub(clock_ns=lambda: 10**18)
+    with can.Bus(interface="virtual", channel=f"h{port}") as rx_hub, \
+            can.Bus(interface="virtual", channel=f"t{port}") as rx_thread:
+        hub_feed = hub.open_feed(path, f"h{port}", epoch_ns=0, lead_s=0.0, file_t0_ns=None, realtime=True)
+        hub_feed.start()
+        assert hub.pump() == 3 and hub.done
+        thread_feed = CanLogFeed(path, f"t{port}", offset_ns=0, realtime=False)
+        thread_feed.start()
+        deadline = time.monotonic() + 5.0
+        while not thread_feed.done and time.monotonic() < deadline:
+            time.sleep(0.01)
+        for feed, rx in ((hub_feed, rx_hub), (thread_feed, rx_thread)):
+            got = []
+            while (m := rx.recv(0.2)) is not None:
+                got.append(m.data[0])
+            assert got == [1, 2, 5], feed
+            assert feed.done and feed.counters["feed_frames_sent"] == 3
+            assert feed.counters["feed_bad_lines"] == 4 and feed.counters["feed_read_errors"] == 0
+            assert feed.error is not None and f"{path}:2: not a candump frame" in feed.error
+    hub.close()

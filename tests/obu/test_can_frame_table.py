@@ -77,3 +77,36 @@ def test_other_formats_go_through_python_cans_reader(tmp_path: Path) -> None:
                         is_extended_id=False) for k in range(6)]
     table = load_frame_table(_write(tmp_path / "c.asc", msgs), frozenset({0x100}))
     assert [d[0] for d in table.data] == [0, 2, 4] and table.filtered == 3 and table.error is None
+
+
+_GOOD = [b"(1700000000.000000) can0 100#0102\n", b"(1700000000.010000) can0 100#03\n",
+         b"(1700000000.020000) can0 101#R\n", b"(1700000000.030000) can0 100#04\n"]
+
+
+def _spoiled(path: Path) -> Path:
+    """Good lines around a garbage line, a line with bytes that are not UTF-8, and times beyond int64 ns (fast path
+    and python-can's path, a remote frame)."""
+    path.write_bytes(_GOOD[0] + b"hello there\n" + _GOOD[1] + b"(1700000000.015000) can0 100#\xff\xfe\n"
+                     + b"(99999999999.000000) can0 100#05\n" + _GOOD[2] + b"(99999999999.5) can0 101#R\n" + _GOOD[3])
+    return path
+
+
+def test_skip_bad_lines_counts_every_kind_of_bad_line_and_keeps_the_frames_after_them(tmp_path: Path) -> None:
+    path = _spoiled(tmp_path / "s.log")
+    table = load_frame_table(path, skip_bad_lines=True)
+    assert list(table.ids) == [0x100, 0x100, 0x101, 0x100]
+    assert [bytes(d) for d in table.data] == [b"\x01\x02", b"\x03", b"", b"\x04"]
+    assert table.bad_lines == 4 and table.error is None
+    assert [e.split(": not a candump frame")[0] for e in table.bad_line_examples] == [
+        f"{path}:2", f"{path}:4", f"{path}:5", f"{path}:7"]
+    assert "hello there" in table.bad_line_examples[0] and "int64" in table.bad_line_examples[2]
+
+
+def test_without_skipping_a_bad_byte_or_a_huge_time_ends_the_table_keeping_the_frames_before(tmp_path: Path) -> None:
+    for bad in (b"(1700000000.015000) can0 100#\xff\xfe\n", b"(99999999999.000000) can0 100#05\n",
+                b"(99999999999.5) can0 101#R\n"):
+        path = tmp_path / "t.log"
+        path.write_bytes(_GOOD[0] + _GOOD[1] + bad + _GOOD[3])
+        table = load_frame_table(path)  # never raises, whatever the line
+        assert list(table.ids) == [0x100, 0x100], bad
+        assert table.error is not None and f"{path}:3: not a candump frame" in table.error, table.error

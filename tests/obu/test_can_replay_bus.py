@@ -163,3 +163,37 @@ def test_polling_obus_read_their_logs_as_buses(tmp_path: Path) -> None:
             for d in daemons:
                 d.close()
     check_polled_counters(counters)
+
+
+def test_bad_lines_are_skipped_and_counted_and_the_frames_after_them_replayed(tmp_path: Path,
+                                                                              caplog: pytest.LogCaptureFixture
+                                                                              ) -> None:
+    path = tmp_path / "bad.log"
+    path.write_bytes(b"(1700000000.000000) can0 100#01\n"
+                     b"garbage\n"
+                     b"(1700000000.010000) can0 100#\xff02\n"
+                     b"(1700000000.020000) can0 100#03\n"
+                     b"(99999999999999.000000) can0 100#04\n"
+                     b"(1700000000.030000) can0 100#05\n")
+    with ReplayBus(path, realtime=False) as bus:
+        bus.start()
+        got = _drain(bus)
+        assert [m.data[0] for m in got] == [1, 3, 5]
+        assert bus.done and bus.counters["feed_bad_lines"] == 3 and bus.counters["feed_read_errors"] == 0
+        assert bus.counters["feed_frames_sent"] == 3
+        assert bus.error is not None and f"{path}:2: not a candump frame: 'garbage'" in bus.error
+    assert f"{path}:3: not a candump frame" in caplog.text and f"{path}:5: not a candump frame" in caplog.text
+
+
+def test_a_log_whose_reader_fails_part_way_is_replayed_to_there_and_counted(tmp_path: Path) -> None:
+    path = _log(tmp_path / "a.asc", [(T0_NS + 10_000_000 * i, 0x100, bytes([i])) for i in range(5)])
+    lines = path.read_text().splitlines(keepends=True)
+    at = [i for i, line in enumerate(lines) if " Rx " in line][2]  # the third frame's ID is not hex
+    lines[at] = lines[at].replace(" 100 ", " 1G0 ")
+    path.write_text("".join(lines))
+    with ReplayBus(path, realtime=False) as bus:
+        bus.start()
+        got = _drain(bus)
+        assert [m.data[0] for m in got] == [0, 1]
+        assert bus.done and bus.counters["feed_read_errors"] == 1
+        assert bus.error is not None and "1G0" in bus.error and str(path) in bus.error

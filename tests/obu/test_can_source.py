@@ -195,3 +195,53 @@ def test_send_log_onto_a_virtual_bus(tmp_path: Path) -> None:
         assert sum(fake.slept) == pytest.approx(0.082, abs=1e-6)
         got = [m for _ in range(15) if (m := rx.recv(timeout=1.0)) is not None]
     assert [m.arbitration_id for m in got] == [0x110, 0x100, 0x400] * 5
+
+
+def _spoiled_log(path: Path) -> Path:
+    """A candump log of the sim car's frames with a garbage line, bytes that are not UTF-8 and a time beyond int64 ns
+    among them (lines 4, 8, 12)."""
+    lines = _write_log(path, _sim_messages(5)).read_bytes().splitlines(keepends=True)
+    lines.insert(3, b"this is garbage\n")
+    lines.insert(7, b"(1700000000.5) can0 100#\xff\xfe\n")
+    lines.insert(11, b"(1e30) can0 100#0000000000000000\n")
+    path.write_bytes(b"".join(lines))
+    return path
+
+
+def test_a_bad_candump_line_is_an_error_naming_file_and_line_or_skipped_when_asked(tmp_path: Path) -> None:
+    from obu.can.source import LogReadError
+
+    path = _spoiled_log(tmp_path / "drive.log")
+    with pytest.raises(LogReadError, match=rf"CAN log {re.escape(str(path))}:4: not a candump frame: "
+                                           r"'this is garbage' \(ValueError: "):
+        list(iter_log_messages(path))
+    told: list[str] = []
+    msgs = list(iter_log_messages(path, on_bad_line=told.append))
+    assert len(msgs) == 15  # every frame, those after the bad lines too
+    assert [t.split(": not a candump frame")[0] for t in told] == [f"CAN log {path}:{n}" for n in (4, 8, 12)]
+    assert "int64" in told[2]
+    samples = list(iter_log_samples(SIM, path, on_bad_line=told.append))
+    assert len(samples) == 5
+    import gzip
+
+    gz = tmp_path / "drive.log.gz"
+    gz.write_bytes(gzip.compress(path.read_bytes()))
+    assert len(list(iter_log_messages(gz, on_bad_line=lambda _p: None))) == 15
+    with pytest.raises(LogReadError, match=r"drive.log.gz:4: not a candump frame"):
+        list(iter_log_messages(gz))
+
+
+def test_a_broken_log_of_another_format_is_an_error_naming_the_file_never_the_readers_own(tmp_path: Path) -> None:
+    from obu.can.source import LogReadError
+
+    blf = tmp_path / "bad.blf"
+    blf.write_bytes(b"not a blf at all")
+    with pytest.raises(LogReadError, match=rf"CAN log {re.escape(str(blf))}: cannot read \(after 0 frames\): "
+                                           r"struct.error: "):
+        list(iter_log_messages(blf))
+    asc = _write_log(tmp_path / "drive.asc", _sim_messages(3))
+    text = asc.read_text().replace(" 400 ", " 4G0 ", 1)
+    asc.write_text(text)
+    bad_no = next(n for n, line in enumerate(text.splitlines(), 1) if " 4G0 " in line)
+    with pytest.raises(LogReadError, match=rf"CAN log {re.escape(str(asc))}:{bad_no}: cannot read \(after 2 frames\)"):
+        list(iter_log_messages(asc))

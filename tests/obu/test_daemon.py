@@ -478,3 +478,96 @@ def test_two_obus_share_one_session_and_bad_frames_do_not_stop_them() -> None:
     assert c1["frames"] == 2 and c1["can_wrong_length"] == 1 and c1["can_checksum_errors"] == 1
     assert c1["can_callback_errors"] == 0 and c1["samples"] == 0
     assert c2["frames"] == 0 and c2["can_wrong_length"] == 0  # v2's bus is its own
+
+
+# --- the state file of a daemon that never ran; bad lines in a replayed log -------------------------------------
+
+
+def _obu_run_failing_on_its_bus(state: Path, vehicle_id: str) -> subprocess.CompletedProcess[str]:
+    """``cvis obu run`` whose CAN bus cannot be opened (a socketcan channel that does not exist)."""
+    return subprocess.run([sys.executable, "-m", "cvis", "obu", "run", "--vehicle-id", vehicle_id, "--mode", "peer",
+                           "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--can-interface", "socketcan",
+                           "--can-channel", "nonexist0", "--state-file", str(state)],
+                          capture_output=True, text=True, cwd=REPO, timeout=60)
+
+
+def test_a_daemon_that_never_ran_leaves_the_state_file_as_it_was(tmp_path: Path) -> None:
+    params = LearnedParams(speed_scale=1.01, steering_offset_rad=0.006, understeer_gradient_s2pm=0.003,
+                           yaw_rate_bias_rps=-0.002, sigma_speed_scale=0.001, sigma_steering_offset_rad=0.001,
+                           sigma_understeer_gradient_s2pm=0.0003, sigma_yaw_rate_bias_rps=0.0001)
+    # another vehicle's file: kept, byte for byte, and said so
+    other = tmp_path / "car1.json"
+    save_state(other, params, vehicle_id="car1", profile="cvis_sim_car", saved_at_ns=1)
+    before = other.read_bytes()
+    proc = _obu_run_failing_on_its_bus(other, "car0")
+    assert proc.returncode == 1, proc.stderr
+    assert "error: settings: can: cannot open socketcan channel nonexist0" in proc.stderr, proc.stderr
+    assert f"state file {other} is kept as it is" in proc.stderr and "Traceback" not in proc.stderr
+    assert other.read_bytes() == before
+    # its own file: nothing was learned, nothing is written
+    own = tmp_path / "car0.json"
+    save_state(own, params, vehicle_id="car0", profile="cvis_sim_car", saved_at_ns=1)
+    before = own.read_bytes()
+    assert _obu_run_failing_on_its_bus(own, "car0").returncode == 1
+    assert own.read_bytes() == before
+    # no file yet: none is made with the defaults
+    none = tmp_path / "none.json"
+    assert _obu_run_failing_on_its_bus(none, "car0").returncode == 1
+    assert not none.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["car0.json", "car1.json"]
+
+
+_BAD_LINES = (b"this is garbage\n", b"(1700000000.000000) can0 100#\xff\xfe00\n",
+              b"(99999999999.000000) can0 100#0000000000000000\n")
+"""Garbage, a byte that is not UTF-8, a time beyond int64 ns."""
+
+
+def _spoiled_copy(log: Path, out: Path, after_line: int = 500) -> int:
+    """``log`` with :data:`_BAD_LINES` after its line ``after_line`` (and one at the end), at ``out``; its frames."""
+    lines = log.read_bytes().splitlines(keepends=True)
+    out.write_bytes(b"".join(lines[:after_line]) + b"".join(_BAD_LINES) + b"".join(lines[after_line:])
+                    + _BAD_LINES[0])
+    return len(lines)
+
+
+@pytest.mark.parametrize("via", ["bus", "virtual"])
+def test_bad_lines_in_a_replayed_log_are_skipped_counted_and_the_rest_replayed(sim_run: SimRun, tmp_path: Path,
+                                                                               via: str) -> None:
+    from obu.can.source import read_log_samples
+
+    log = tmp_path / "car0.log"
+    n_frames = _spoiled_copy(sim_run.log, log)
+    settings = load_settings(None, {"vehicle_id": "car0", "can": {"log_file": str(log), "replay": "fast",
+                                                                  "exit_at_end": True, "replay_via": via}})
+    index, profile = load_resources(settings)
+    conf = zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{free_tcp_port()}"]))
+    stop = threading.Event()
+    with zenoh.open(conf) as session:
+        daemon = ObuDaemon(settings, session, index, profile)
+        thread = threading.Thread(target=daemon.run, args=(stop,), daemon=True)
+        thread.start()
+        thread.join(30.0)
+        exited = not thread.is_alive()
+        beat = daemon.heartbeat()
+        stop.set()
+        thread.join(5.0)
+    assert exited, "the replay with exit_at_end did not end"
+    c = beat.counters
+    assert c["feed_bad_lines"] == 4 and c["feed_read_errors"] == 0, c
+    assert c["frames"] == c["feed_frames_sent"] == n_frames, c  # every good frame, those after the bad ones too
+    assert c["samples"] == len(read_log_samples(profile, sim_run.log)), c
+    assert "replay_done" in beat.flags
+    assert daemon.feed is not None and daemon.feed.error is not None
+    assert f"{log}:501: not a candump frame: 'this is garbage'" in daemon.feed.error
+
+
+def test_cvis_obu_run_says_at_the_end_of_a_replay_what_it_skipped(sim_run: SimRun, tmp_path: Path) -> None:
+    log = tmp_path / "car0.log"
+    _spoiled_copy(sim_run.log, log)
+    proc = subprocess.run([sys.executable, "-m", "cvis", "obu", "run", "--vehicle-id", "car0", "--mode", "peer",
+                           "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--can-log", str(log), "--replay", "fast",
+                           "--exit-at-end"], capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert f"warning: CAN log: 4 bad lines skipped (the first: {log}:501: not a candump frame" in proc.stderr, \
+        proc.stderr
+    assert f"{log}:502: not a candump frame" in proc.stderr  # each logged (the first few)
+    assert "Traceback" not in proc.stderr

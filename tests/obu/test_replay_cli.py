@@ -205,3 +205,50 @@ def test_replay_of_a_file_python_can_cannot_read_names_it(inputs: dict[str, Path
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.startswith(f"error: CAN log {not_a_log}: .txt is not a log format python-can reads")
     assert ".blf" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_replay_skips_bad_can_lines_names_each_and_says_how_many(inputs: dict[str, Path]) -> None:
+    lines = inputs["can"].read_bytes().splitlines(keepends=True)
+    spoiled = inputs["dir"] / "spoiled.log"
+    spoiled.write_bytes(b"".join(lines[:500]) + b"this is garbage\n" + b"(1700000005.0) can0 0B4#\xff\xfe\n"
+                        + b"".join(lines[500:]))
+    out = inputs["dir"] / "spoiled.jsonl"
+    proc = _obu("replay", "--profile", "cvis_sim_car", "--can", str(spoiled), "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert f"warning: CAN log {spoiled}:501: not a candump frame: 'this is garbage'" in proc.stderr, proc.stderr
+    assert f"warning: CAN log {spoiled}:502: not a candump frame" in proc.stderr
+    assert "600 samples" in proc.stderr  # every frame after them was read
+    assert f"CAN log {spoiled}: 2 bad lines skipped" in proc.stderr
+    assert len(out.read_text().splitlines()) == 119 and "Traceback" not in proc.stderr
+
+
+def test_replay_of_a_broken_empty_or_useless_log_is_an_error_and_writes_nothing(inputs: dict[str, Path]) -> None:
+    d = inputs["dir"]
+    frames = inputs["can"].read_text().splitlines()
+    cases = {
+        "garbage.blf": (b"\x00garbage that is no BLF", "cannot read (after 0 frames): struct.error: "),
+        "empty.log": (b"", "no CAN frames"),
+        "blank.log": (b"\n\n", "no CAN frames"),
+        "only_garbage.log": (b"hello\nworld\n", "no CAN frames (2 bad lines skipped)"),
+        "others.log": (b"(1700000000.000000) can0 7FF#00\n(1700000000.010000) can0 7FE#00\n",
+                       "none of its 2 frames gave a motion sample of profile cvis_sim_car"),
+        "steering_only.log": ("\n".join(f for f in frames if " 110#" in f).encode() + b"\n",
+                              "none of its 600 frames gave a motion sample of profile cvis_sim_car (it reads the IDs "
+                              "0x100, 0x110, 0x120, 0x130; 600 decoded)"),
+    }
+    for name, (content, message) in cases.items():
+        log = d / name
+        log.write_bytes(content)
+        out = d / f"{name}.jsonl"
+        proc = _obu("replay", "--profile", "cvis_sim_car", "--can", str(log), "--out", str(out))
+        assert proc.returncode == 2, (name, proc.stderr)
+        assert proc.stderr.startswith(f"error: CAN log {log}"), (name, proc.stderr)
+        assert message in proc.stderr, (name, proc.stderr)
+        assert "Traceback" not in proc.stderr, (name, proc.stderr)
+        assert not out.exists(), name  # no partial output
+        assert not [p for p in d.iterdir() if p.name.startswith(f".{out.name}")], name  # no temporary left
+    # an older output is left as it was
+    old = d / "old.jsonl"
+    old.write_text("old\n")
+    proc = _obu("replay", "--profile", "cvis_sim_car", "--can", str(d / "empty.log"), "--out", str(old))
+    assert proc.returncode == 2 and old.read_text() == "old\n"

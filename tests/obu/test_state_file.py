@@ -133,3 +133,123 @@ def test_a_failed_write_keeps_the_old_file(tmp_path: Path) -> None:
         save_state(blocker, LearnedParams(), saved_at_ns=2, **WHO)
     assert load_state(path, **WHO).params == PARAMS
     assert sorted(p.name for p in tmp_path.iterdir()) == ["state.json", "state.json.d"]
+
+
+# --- values that overflow or are physically impossible; files that are not this vehicle's to replace --------------
+
+
+@pytest.mark.parametrize(
+    ("text", "where"),
+    [
+        ('"steering_offset_rad": 1' + "0" * 400, "learned.steering_offset_rad: expected a finite number, got an "
+         "integer of 401 digits"),  # float() of it: OverflowError
+        ('"yaw_rate_bias_rps": 1' + "0" * 5000, "not JSON"),  # beyond Python's 4300-digit int limit: ValueError
+        ('"speed_scale": 1e400', "learned.speed_scale: expected a finite number"),  # inf
+        ('"sigma_speed_scale": 1e200', "learned.sigma_speed_scale: 1e+200 is outside its physical bound"),
+        ('"steering_offset_rad": 3e6', "learned.steering_offset_rad: 3000000.0 is outside"),
+        ('"understeer_gradient_s2pm": -0.5', "learned.understeer_gradient_s2pm: -0.5 is outside"),
+        ('"yaw_rate_bias_rps": -1e9', "learned.yaw_rate_bias_rps: -1000000000.0 is outside"),
+        ('"sigma_steering_offset_rad": 1e100', "learned.sigma_steering_offset_rad: 1e+100 is outside"),
+        ('"sigma_understeer_gradient_s2pm": 2.0', "learned.sigma_understeer_gradient_s2pm: 2.0 is outside"),
+        ('"sigma_yaw_rate_bias_rps": 1e100', "learned.sigma_yaw_rate_bias_rps: 1e+100 is outside"),
+    ],
+)
+def test_overflowing_or_implausible_values_are_corrupt_never_an_exception(tmp_path: Path, text: str,
+                                                                          where: str) -> None:
+    name = text.split('"')[1]
+    doc = json.dumps(_doc(**{name: 0.0}))
+    assert f'"{name}": 0.0' in doc
+    path = tmp_path / "state.json"
+    path.write_text(doc.replace(f'"{name}": 0.0', text))
+    found = load_state(path, **WHO)
+    assert found.params is None and found.problem is not None
+    assert found.problem.code == "corrupt" and found.problem.replaceable
+    assert where in found.problem.message and str(path) in found.problem.message
+    assert len(found.problem.message) < 300  # a 5000-digit number is not echoed
+    keeper = StateKeeper(path, **WHO)
+    assert keeper.load() is None and keeper.counters["state_file_corrupt"] == 1
+
+
+def test_every_learned_field_has_a_bound_that_the_reckoner_can_start_from() -> None:
+    from obu.profile import find_profile
+    from obu.state_file import LEARNED_BOUNDS
+    from obu.tracker import Tracker
+    from road_db import default_db_path
+    from road_db.formats.json import load_road_db
+    from road_db.index import RoadIndex
+
+    assert set(LEARNED_BOUNDS) == set(LearnedParams.__dataclass_fields__)
+    index = RoadIndex.build(load_road_db(default_db_path()))
+    profile = find_profile("cvis_sim_car")
+    for name, (lo, hi) in LEARNED_BOUNDS.items():
+        default = getattr(LearnedParams(), name)
+        assert lo <= default <= hi, name
+        for edge in (lo, hi):
+            if name == "speed_scale":
+                edge = edge * 1.001 if edge == lo else edge * 0.999  # an open interval
+            Tracker(index, profile, vehicle_id="car0", params=LearnedParams(**{name: edge}))  # no OverflowError
+
+
+def test_loaded_values_at_the_bounds_are_used(tmp_path: Path) -> None:
+    from obu.state_file import LEARNED_BOUNDS
+
+    edges = {name: (hi if name != "speed_scale" else 1.9) for name, (_lo, hi) in LEARNED_BOUNDS.items()}
+    path = tmp_path / "state.json"
+    path.write_text(json.dumps(_doc(**edges)))
+    found = load_state(path, **WHO)
+    assert found.problem is None and found.params == LearnedParams(**edges)
+
+
+@pytest.mark.parametrize(
+    ("case", "code"),
+    [
+        ("other_vehicle", "other_vehicle"),
+        ("other_profile", "other_vehicle"),
+        ("other_version", "corrupt"),
+        ("other_format", "corrupt"),
+        ("unreadable", "unreadable"),
+    ],
+)
+def test_a_file_that_is_not_this_vehicles_is_never_written_over(tmp_path: Path, caplog: pytest.LogCaptureFixture,
+                                                                case: str, code: str) -> None:
+    path = tmp_path / "state.json"
+    contents = {
+        "other_vehicle": {**_doc(), "vehicle_id": "car1"},
+        "other_profile": {**_doc(), "profile": "toyota_rav4_2017"},
+        "other_version": {**_doc(), "version": VERSION + 1},
+        "other_format": {"settings": {"colour": "red"}},
+    }
+    if case == "unreadable":
+        path.mkdir()  # reading it fails (IsADirectoryError)
+        (path / "keep").write_text("x")
+    else:
+        path.write_text(json.dumps(contents[case]))
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    data = path.read_bytes() if path.is_file() else None
+    keeper = StateKeeper(path, min_interval_s=0.0, **WHO)
+    assert keeper.load() is None
+    assert keeper.counters[f"state_file_{code}"] == 1 and keeper.counters["state_file_kept"] == 1
+    assert keeper.kept is not None and keeper.kept.code == code
+    assert not keeper.offer(PARAMS, 100.0, 1)
+    assert not keeper.close(LearnedParams(speed_scale=1.05), 200.0, 2)
+    assert keeper.counters["state_saves"] == 0 and keeper.counters["state_save_errors"] == 0
+    if data is not None:
+        assert path.read_bytes() == data  # byte for byte
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before  # no side file, no temporary left
+    assert f"state file {path} is kept as it is" in caplog.text
+    assert f"learned parameters not saved: the state file {path} is not this vehicle's to replace" in caplog.text
+
+
+def test_implausible_learned_values_are_not_saved_over_good_ones(tmp_path: Path,
+                                                                 caplog: pytest.LogCaptureFixture) -> None:
+    path = tmp_path / "state.json"
+    save_state(path, PARAMS, saved_at_ns=1, **WHO)
+    keeper = StateKeeper(path, min_interval_s=0.0, **WHO)
+    assert keeper.load() == PARAMS
+    diverged = LearnedParams(speed_scale=1.01, steering_offset_rad=0.4, sigma_yaw_rate_bias_rps=3.0)
+    assert not keeper.close(diverged, 1.0, 2)
+    assert keeper.counters["state_save_errors"] == 1 and keeper.counters["state_saves"] == 0
+    assert "learned.steering_offset_rad: 0.4 is outside its physical bound" in caplog.text
+    found = load_state(path, **WHO)
+    assert found.params == PARAMS and found.saved_at_ns == 1
+    assert keeper.close(LearnedParams(speed_scale=1.01), 2.0, 3)  # plausible ones are written as before
