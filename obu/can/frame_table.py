@@ -27,8 +27,8 @@ from pathlib import Path
 
 import can
 
+from obu.can.log_frames import _bad_line, _candump_fields, _candump_line, iter_log_frames
 from obu.can.source import MAX_LOG_T_NS
-from obu.can_feed import _bad_line, _candump_fields, _candump_line, iter_log_frames
 
 __all__ = ["MAX_BAD_LINE_EXAMPLES", "FrameTable", "load_frame_table"]
 

@@ -43,7 +43,7 @@ from typing import Any
 import can
 
 from obu.can.frame_table import FrameTable, load_frame_table
-from obu.can_feed import FeedError, _Frame
+from obu.can.log_frames import FeedError, _Frame
 
 __all__ = ["ReplayBus"]
 
