@@ -45,7 +45,8 @@ On the network, for vehicle ``V``
   ``bad_messages`` (bad payloads + key mismatches + messages the tracker found inconsistent with the database),
   ``queue_high_water``, ``queue_overflow``, the decisions by reason ``decision_<decision>_<reason>``, the CAN
   decoder's ``can_*``, the feed's ``feed_*``, the state file's ``state_*``); flags ``status_<status>``,
-  ``no_router``, ``can_silent``, ``replay_done``, ``listening_all``;
+  ``no_router``, ``can_silent``, ``replay_done``, ``listening_all``, ``can_log_damaged`` (a replayed log's bad lines
+  skipped: ``feed_bad_lines``, ``feed_read_errors``), ``can_time_outliers`` (frames far ahead of the time line);
 * calibration subscriptions ``cvis/v1/calibration/{section}/*`` for the sections of
   :func:`obu.subscriptions.sections_to_subscribe` around the matched section, re-declared (new ones first, so there
   is no gap) when the reported section changes. Before the first matched section: the start hint's section and
@@ -502,9 +503,14 @@ class ObuDaemon:
             flags.append("replay_done")
         if self._subs.listening_all:
             flags.append("listening_all")
+        counters = self.all_counters()
+        if counters.get("feed_bad_lines", 0) or counters.get("feed_read_errors", 0):
+            flags.append("can_log_damaged")  # bad lines skipped, or a reader that could not go on
+        if counters.get("can_time_outliers", 0):
+            flags.append("can_time_outliers")  # frames stamped far ahead of the time line, dropped
         return Heartbeat(
             sender_id=self.vehicle_id, seq=self._next_seq(), sent_at_ns=self._clock_ns(), role="obu",
-            uptime_s=max(self._mono() - self._t0_mono, 0.0), counters=self.all_counters(),
+            uptime_s=max(self._mono() - self._t0_mono, 0.0), counters=counters,
             flags=tuple(flags[:MAX_FLAGS]), software_version=SOFTWARE_VERSION,
         )
 

@@ -555,7 +555,7 @@ def test_bad_lines_in_a_replayed_log_are_skipped_counted_and_the_rest_replayed(s
     assert c["feed_bad_lines"] == 4 and c["feed_read_errors"] == 0, c
     assert c["frames"] == c["feed_frames_sent"] == n_frames, c  # every good frame, those after the bad ones too
     assert c["samples"] == len(read_log_samples(profile, sim_run.log)), c
-    assert "replay_done" in beat.flags
+    assert "replay_done" in beat.flags and "can_log_damaged" in beat.flags  # the counter and a flag
     assert daemon.feed is not None and daemon.feed.error is not None
     assert f"{log}:501: not a candump frame: 'this is garbage'" in daemon.feed.error
 
