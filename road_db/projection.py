@@ -7,7 +7,8 @@ point, and ``offset_m``, the signed lateral distance from it (positive to the le
 
 Search: every section's reference line is cut into its segments, concatenated in database order into global arrays.
 A uniform grid of ``_GRID_CELL_M`` cells lists, per cell, the segments that a point of the cell within
-``_GRID_NEAR_M`` of some section's lanes can project onto; a point whose best grid candidate is farther than that
+``_GRID_NEAR_M`` of some section's lanes can project onto (a long segment only in the cells along it, and one too
+long even for that in a short list checked for every point); a point whose best grid candidate is farther than that
 falls back to all segments. Each candidate section is scored by :func:`_lane_cost` plus a heading penalty.
 """
 
@@ -27,6 +28,8 @@ from road_db.section_entry import S_TOL_M, SectionEntry, lane_in
 HEADING_PENALTY_M = 5.0
 _GRID_CELL_M = 20.0
 _GRID_NEAR_M = 5.0
+_GRID_BOX_CELLS = 1024  # a segment whose buffered box spans more cells is gridded along its corridor only
+_GRID_MAX_CELLS = 1 << 17  # a segment whose corridor spans more cells is not gridded: checked for every point
 _BOUND_SLACK_M = 1e-6  # rounding allowance of Projector.best's cost lower bound (metres; the rounding is ~1e-12)
 
 #: A candidate: ``(cost, geometric cost, entry, s guess)`` (metres, metres, section, metres along it).
@@ -59,9 +62,44 @@ def _lane_cost(entry: SectionEntry, s_m: float, offset_m: float) -> float:
     return math.hypot(over, lateral)
 
 
+def _corridor_cells(a: FloatArray, b: FloatArray, r: float, origin: tuple[float, float],
+                    max_cells: int) -> list[tuple[int, int]] | None:
+    """The cells that may hold a point within ``r`` of segment ``a``-``b``, walked along its major axis (a
+    superset of its capsule, a subset of its buffered box); None if that would be more than ``~max_cells``."""
+    major = 0 if abs(b[0] - a[0]) >= abs(b[1] - a[1]) else 1
+    minor = 1 - major
+    o_maj, o_min = origin[major], origin[minor]
+    m_lo, m_hi = min(a[major], b[major]), max(a[major], b[major])
+    c0 = math.floor((m_lo - r - o_maj) / _GRID_CELL_M)
+    c1 = math.floor((m_hi + r - o_maj) / _GRID_CELL_M)
+    if (c1 - c0 + 1) * (3.0 + 4.0 * r / _GRID_CELL_M) > max_cells:
+        return None
+    slope = (b[minor] - a[minor]) / (b[major] - a[major])
+    col = np.arange(c0, c1 + 1)
+    # segment points whose major coordinate is within r of the column (a point within r of the segment is
+    # within r of such a point on both axes): their minor range, buffered by r, bounds the column's cells
+    s_lo = np.maximum(o_maj + col * _GRID_CELL_M - r, m_lo)
+    s_hi = np.minimum(o_maj + (col + 1) * _GRID_CELL_M + r, m_hi)
+    v_lo = a[minor] + (s_lo - a[major]) * slope
+    v_hi = a[minor] + (s_hi - a[major]) * slope
+    slack = r + 1e-6 * (1.0 + abs(a[minor]) + abs(b[minor]))  # rounding allowance
+    r0 = np.floor((np.minimum(v_lo, v_hi) - slack - o_min) / _GRID_CELL_M).astype(int)
+    r1 = np.floor((np.maximum(v_lo, v_hi) + slack - o_min) / _GRID_CELL_M).astype(int)
+    out: list[tuple[int, int]] = []
+    for c, lo_c, hi_c in zip(col.tolist(), r0.tolist(), r1.tolist(), strict=True):
+        out.extend(((c, v) if major == 0 else (v, c)) for v in range(lo_c, hi_c + 1))
+    return out
+
+
 def _build_grid(a: FloatArray, u: FloatArray, seg_len: FloatArray, sec_of: np.ndarray,
-                entries: Sequence[SectionEntry]) -> tuple[tuple[float, float], dict[tuple[int, int], np.ndarray]]:
-    """Uniform grid: cell -> global indices of segments within ``extent + _GRID_NEAR_M`` of the cell."""
+                entries: Sequence[SectionEntry]) -> tuple[tuple[float, float], dict[tuple[int, int], np.ndarray],
+                                                          np.ndarray]:
+    """Uniform grid: cell -> global indices of segments within ``extent + _GRID_NEAR_M`` of the cell, and the
+    segments too long to grid in about ``_GRID_MAX_CELLS`` cells (candidates everywhere).
+
+    A segment whose buffered box spans at most ``_GRID_BOX_CELLS`` cells is listed in all of them; a longer one
+    only in the cells of its corridor (:func:`_corridor_cells`), or, if even that is too many, in none.
+    """
     b = a + u * seg_len[:, None]
     # A point within _GRID_NEAR_M of a section's lanes (overshoot beyond its ends included) is within
     # extent + _GRID_NEAR_M of the segment it projects onto: buffer each segment's box by that much.
@@ -74,16 +112,28 @@ def _build_grid(a: FloatArray, u: FloatArray, seg_len: FloatArray, sec_of: np.nd
     iy0 = np.floor((lo[:, 1] - origin[1]) / _GRID_CELL_M).astype(int)
     ix1 = np.floor((hi[:, 0] - origin[0]) / _GRID_CELL_M).astype(int)
     iy1 = np.floor((hi[:, 1] - origin[1]) / _GRID_CELL_M).astype(int)
+    n_box = (ix1 - ix0 + 1).astype(float) * (iy1 - iy0 + 1).astype(float)
+    always: list[int] = []
     for g in range(len(a)):
-        for ix in range(ix0[g], ix1[g] + 1):
-            for iy in range(iy0[g], iy1[g] + 1):
-                cells.setdefault((ix, iy), []).append(g)
+        if n_box[g] <= _GRID_BOX_CELLS:
+            for ix in range(ix0[g], ix1[g] + 1):
+                for iy in range(iy0[g], iy1[g] + 1):
+                    cells.setdefault((ix, iy), []).append(g)
+            continue
+        corridor = _corridor_cells(a[g], b[g], float(buf[g]), origin, _GRID_MAX_CELLS)
+        if corridor is None:
+            always.append(g)
+            continue
+        for key in corridor:
+            cells.setdefault(key, []).append(g)
     grid = {}
     for key, idx in cells.items():
         arr = np.array(sorted(idx), dtype=np.intp)
         arr.setflags(write=False)
         grid[key] = arr
-    return origin, grid
+    always_arr = np.array(always, dtype=np.intp)
+    always_arr.setflags(write=False)
+    return origin, grid, always_arr
 
 
 @dataclass(frozen=True, slots=True, eq=False, repr=False)
@@ -101,6 +151,7 @@ class Projector:
     seg_sec: np.ndarray
     grid_origin: tuple[float, float]
     grid: Mapping[tuple[int, int], np.ndarray]
+    grid_always: np.ndarray  # segments in no grid cell (too long to grid): candidates in every cell
     sec_extent: FloatArray  # per section (database order): extent_m
 
     @classmethod
@@ -130,14 +181,14 @@ class Projector:
         a = np.concatenate(seg_a)
         u = np.concatenate(seg_u)
         sec_of = np.concatenate(seg_sec)
-        origin, grid = _build_grid(a, u, np.concatenate(seg_len), sec_of, entries)
+        origin, grid, always = _build_grid(a, u, np.concatenate(seg_len), sec_of, entries)
         lo_all, hi_all, s_all = np.concatenate(seg_lo), np.concatenate(seg_hi), np.concatenate(seg_s)
         for arr in (a, u, sec_of, lo_all, hi_all, s_all):
             arr.setflags(write=False)
         return cls(
             entries=tuple(entries), seg_range=MappingProxyType(seg_range),
             seg_a=a, seg_u=u, seg_lo=lo_all, seg_hi=hi_all, seg_s=s_all, seg_sec=sec_of,
-            grid_origin=origin, grid=MappingProxyType(grid),
+            grid_origin=origin, grid=MappingProxyType(grid), grid_always=always,
             sec_extent=np.array([e.extent_m for e in entries], dtype=np.float64),
         )
 
@@ -146,6 +197,8 @@ class Projector:
         cell = (math.floor((x_m - self.grid_origin[0]) / _GRID_CELL_M),
                 math.floor((y_m - self.grid_origin[1]) / _GRID_CELL_M))
         idx = self.grid.get(cell)
+        if len(self.grid_always):
+            idx = self.grid_always if idx is None else np.union1d(idx, self.grid_always)
         if idx is not None:
             found = self.best(x_m, y_m, heading_rad, idx)
             if found is not None and found[0] <= _GRID_NEAR_M:

@@ -18,6 +18,8 @@ from road_db.formats.sumo_xml import XmlDoc
 DEFAULT_LANE_WIDTH_M = 3.2
 """SUMO's default lane width (``SUMO_const_laneWidth``)."""
 
+MAX_COORD_M = 1e8
+"""Largest coordinate magnitude the database accepts (:class:`road_db.models.Section` enforces the same)."""
 SKIPPED_FUNCTIONS = frozenset({"internal", "walkingarea", "crossing", "connector"})
 """Edge functions that are not road sections (``internal`` lanes are kept aside for connection paths)."""
 
@@ -126,7 +128,11 @@ def _parse_lane(doc: XmlDoc, elem: ET.Element) -> SumoLane:
     width = doc.float_attr(elem, "width", DEFAULT_LANE_WIDTH_M)
     if width <= 0.0:  # SUMO writes -1 for "default" in some versions
         width = DEFAULT_LANE_WIDTH_M
-    shape = geom.as_line(doc.shape_attr(elem))
+    raw = doc.shape_attr(elem)
+    for x, y in raw:
+        if not (abs(x) < MAX_COORD_M and abs(y) < MAX_COORD_M):  # also rejects nan/inf
+            raise doc.error(elem, f"lane shape point ({x}, {y}) is not finite or is beyond {MAX_COORD_M:g} m")
+    shape = geom.as_line(raw)
     if len(shape) < 2:
         raise doc.error(elem, "lane shape has zero length")
     return SumoLane(

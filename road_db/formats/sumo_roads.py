@@ -59,6 +59,7 @@ TURNS = {
 """SUMO ``dir`` -> our turn (partial left/right count as left/right; ``invalid`` as straight)."""
 
 _OFFSET_SAMPLE_STEP_M = 1.0
+_OFFSET_MAX_SAMPLES = 4096  # per lane: the spacing grows beyond 1 m for lanes longer than this
 
 
 @dataclass(frozen=True, slots=True)
@@ -113,7 +114,7 @@ def reference_line(lanes: list[SumoLane], all_lanes: tuple[SumoLane, ...]) -> F6
 
 def mean_offset_m(ref: F64, shape: F64) -> float:
     """Mean signed lateral distance (left +) of a lane shape from the reference line, ignoring end overhangs."""
-    n = max(int(geom.length_m(shape) / _OFFSET_SAMPLE_STEP_M), 8)
+    n = min(max(int(geom.length_m(shape) / _OFFSET_SAMPLE_STEP_M), 8), _OFFSET_MAX_SAMPLES)
     pts = geom.points_at(shape, np.linspace(0.0, geom.length_m(shape), n + 1))
     s, off = geom.project(ref, pts)
     inner = (s > 1e-6) & (s < geom.length_m(ref) - 1e-6)

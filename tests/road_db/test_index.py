@@ -286,3 +286,58 @@ def test_pruned_best_section_is_the_exhaustive_one(corridor: RoadIndex, which: s
             assert fast[2] is ref[2] and repr((fast[0], fast[1], fast[3])) == repr((ref[0], ref[1], ref[3]))
             compared += 1
     assert compared > 3000
+
+
+def _long_section(sid: str, end: float) -> dict[str, Any]:
+    lane = {"id": f"{sid}_0", "index": 0, "width_m": 3.5, "centre_offset_m": -1.75}
+    return {"id": sid, "name": "", "centreline": [[1000.0, -1000.0], [1000.0 + end, -1000.0 - end]], "lanes": [lane]}
+
+
+@pytest.mark.parametrize(("end", "gridded"), [(300_000.0, True), (7e7, False)])
+def test_a_very_long_diagonal_segment_does_not_explode_the_grid(corridor_data: dict[str, Any], end: float,
+                                                                gridded: bool) -> None:
+    """A 300 km diagonal segment is gridded along its corridor only (not its 300 x 300 km box: 2e8 cells);
+    one of 1e5 km is not gridded at all but checked for every point. Projections near it and near the corridor's
+    sections are still right."""
+    before = RoadIndex.build(RoadDatabase.model_validate(corridor_data))._projector
+    corridor_data["sections"].append(_long_section("long", end))
+    proj = RoadIndex.build(RoadDatabase.model_validate(corridor_data))._projector
+    (g,) = range(*proj.seg_range["long"])
+    entries = sum(len(idx) for idx in proj.grid.values())
+    entries_before = sum(len(idx) for idx in before.grid.values())
+    assert entries - entries_before < 200_000
+    assert (g in proj.grid_always.tolist()) is not gridded and len(proj.grid_always) == (0 if gridded else 1)
+    # points near the long section, far from everything else: left of it at s = d * sqrt 2, 1.75 m to the right
+    for d in (50.0, 12_345.6, 150_000.0, end - 10.0):
+        x, y = 1000.0 + d - 1.2374, -1000.0 - d - 1.2374  # 1.75 m to the right of the heading (1, -1) / sqrt 2
+        p = proj.project(x, y, None, 10.0)
+        assert p is not None and p.section_id == "long" and p.lane_id == "long_0"
+        assert p.s_m == pytest.approx(d * math.sqrt(2.0), abs=1e-3 * max(1.0, d / 1e5))
+        assert p.offset_m == pytest.approx(-1.75, abs=1e-3)
+    # the corridor's own sections project as before
+    rng = np.random.default_rng(5)
+    a = before.seg_a
+    for _ in range(300):
+        x, y = (a[rng.integers(len(a))] + rng.normal(0.0, 8.0, size=2)).tolist()
+        assert proj.project(x, y, None, 10.0) == before.project(x, y, None, 10.0)
+
+
+def test_corridor_cells_cover_the_segments_capsule() -> None:
+    """Every point within r of a long segment falls in one of its corridor cells."""
+    from road_db.projection import _GRID_CELL_M, _corridor_cells
+
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        a, b = rng.uniform(-3000.0, 3000.0, size=2), rng.uniform(-3000.0, 3000.0, size=2)
+        r = float(rng.uniform(5.0, 30.0))
+        origin = (-4000.0, -4000.0)
+        cells = _corridor_cells(a, b, r, origin, 1 << 20)
+        assert cells is not None
+        have = set(cells)
+        t = rng.uniform(0.0, 1.0, size=2000)
+        ang = rng.uniform(0.0, 2.0 * math.pi, size=2000)
+        rad = r * np.sqrt(rng.uniform(0.0, 1.0, size=2000))
+        pts = a + t[:, None] * (b - a) + rad[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        for x, y in pts.tolist():
+            assert (math.floor((x - origin[0]) / _GRID_CELL_M), math.floor((y - origin[1]) / _GRID_CELL_M)) in have
+        assert len(have) < 4.0 * (float(np.hypot(*(b - a))) / _GRID_CELL_M + 2) * (1 + 2 * r / _GRID_CELL_M)

@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 from hypothesis import given
@@ -167,3 +168,49 @@ def test_green_windows() -> None:
     assert green_windows_s(((10.0, "G"), (10.0, "g")), 0) == [(0.0, 20.0)]  # always green
     assert green_windows_s(((10.0, "G"), (5.0, "r"), (20.0, "G"), (5.0, "r")), 0) == [(0.0, 10.0), (15.0, 35.0)]
     assert green_windows_s(((10.0, "r"),), 0) == []
+
+
+# -- absurd lane geometry --------------------------------------------------------------------------------------------
+
+
+def _one_lane_net(shape: str) -> bytes:
+    return (
+        '<net>\n<edge id="e" from="a" to="b">\n'
+        f'  <lane id="e_0" index="0" speed="13.9" length="10" shape="{shape}"/>\n</edge>\n'
+        '<junction id="a" type="dead_end" x="0" y="0"/>\n<junction id="b" type="dead_end" x="10" y="0"/>\n</net>'
+    ).encode()
+
+
+@pytest.mark.parametrize("shape", ["0,-1.6 1e9,-1.6", "0,-1.6 inf,-1.6", "0,-1.6 10,nan", "-1e8,0 10,0"])
+def test_lane_shape_not_finite_or_beyond_the_coordinate_limit(shape: str) -> None:
+    with pytest.raises(RoadDbError, match=r"z\.net\.xml:3: <lane id=\"e_0\">: lane shape point .* is not finite or is "
+                                          r"beyond 1e\+08 m"):
+        convert_sumo(_one_lane_net(shape), "z.net.xml")
+
+
+def test_very_long_lane_imports_with_bounded_offset_samples() -> None:
+    """A 90 000 km lane (inside the coordinate limit) imports quickly: the offset sampling is capped."""
+    db = convert_sumo(_one_lane_net("0,-1.6 9e7,-1.6"), "long.net.xml")
+    (section,) = [s for s in db.sections if s.id == "e"]
+    assert section.lanes[0].centre_offset_m == pytest.approx(0.0)
+
+
+def test_mean_offset_sample_count_is_capped(monkeypatch: pytest.MonkeyPatch) -> None:
+    import numpy as np
+
+    from road_db.formats import sumo_roads
+
+    seen: list[int] = []
+    real = sumo_roads.geom.points_at
+
+    def spy(line: Any, s: Any) -> Any:
+        seen.append(len(s))
+        return real(line, s)
+
+    monkeypatch.setattr(sumo_roads.geom, "points_at", spy)
+    ref = np.array([[0.0, 0.0], [5e7, 0.0]])
+    lane = np.array([[0.0, -1.6], [5e7, -1.6]])
+    assert sumo_roads.mean_offset_m(ref, lane) == pytest.approx(-1.6)
+    assert 0 < seen[-1] <= 5000
+    assert sumo_roads.mean_offset_m(ref / 1e6, lane / np.array([1e6, 1.0])) == pytest.approx(-1.6)
+    assert seen[-1] == 51  # 50 m lane: one sample per metre, as before
