@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 
 class CliError(Exception):
     """A user-facing error: bad arguments, unreadable or invalid input. The message says what and where."""
@@ -22,3 +25,17 @@ def describe_validation_error(exc: Exception) -> str:
         msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
         lines.append(f"{loc}: {msg}")
     return "; ".join(lines)
+
+
+def check_output_file(path: Path, option: str) -> None:
+    """Before a long run: ``path`` can be written as a file (not a directory; its nearest existing parent is a
+    writable directory), else a :class:`CliError` naming ``option``. Nothing is created."""
+    if path.is_dir():
+        raise CliError(f"{option} {path}: is a directory (give a file name)")
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise CliError(f"{option} {path}: {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise CliError(f"{option} {path}: cannot write in {parent}")

@@ -23,7 +23,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from cvis.errors import CliError
+from cvis.errors import CliError, check_output_file
 
 if TYPE_CHECKING:
     from obu.eval_real import Drive, RealGoal
@@ -124,6 +124,8 @@ def paper_cmd(
         raise CliError(f"--seed {seed}: must be >= 0")
     if not 1 <= workers <= 16:
         raise CliError(f"--workers {workers}: must be between 1 and 16")
+    if json_path is not None:
+        check_output_file(json_path, "--json")  # now, not after the experiments
     from road_db import default_db_path
     from road_db.formats.json import load_road_db
     from road_db.index import RoadIndex
@@ -225,6 +227,8 @@ def real_cmd(
 
     spacings = _parse_spacings(spacing)
     plot_dir = _plot_dir(plot)
+    if json_path is not None:
+        check_output_file(json_path, "--json")
     methods = ("ours", "paper") if method is MethodChoice.BOTH else (method.value,)
     try:
         drive = load_drive(data_dir, profile)

@@ -16,7 +16,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from cvis.errors import CliError
+from cvis.errors import CliError, check_output_file
 from cvis.loadtest import (
     CAN_RATE_RANGE_HZ,
     LoadTestConfig,
@@ -178,6 +178,8 @@ def loadtest(
     console = Console(stderr=True, soft_wrap=True)  # a line per message, also in a log (no wrapping at 80)
     if road_db is not None and not road_db.is_file():
         raise CliError(f"--road-db: no such file {road_db}")
+    if out is not None:
+        check_output_file(out, "--out")  # now, not after the run
     if sumo is not None:
         if sumo != "example" and not Path(sumo).is_file():
             raise CliError(f"--sumo: no such file {sumo}")

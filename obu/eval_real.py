@@ -86,22 +86,33 @@ class Drive:
         return float(self.truth.t_ns[-1] - self.truth.t_ns[0]) * 1e-9
 
 
+MIN_TRUTH_COVER = 0.8
+MAX_TRUTH_VALUE = 1e10
+"""The share of the CAN log's time span the ground truth must cover to be evaluated."""
+
+
 def _read_truth(path: Path) -> Truth:
     if not path.is_file():
         raise DriveDataError(f"{path}: no such file (the drive's ground truth)")
-    with path.open(encoding="utf-8") as f:
-        header = [h.strip() for h in f.readline().split(",")]
+    try:
+        with path.open(encoding="utf-8") as f:
+            header = [h.strip() for h in f.readline().split(",")]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DriveDataError(f"{path}: cannot read the ground truth: {exc}") from None
     missing = [c for c in TRUTH_COLUMNS if c not in header]
     if missing:
         raise DriveDataError(f"{path}: header lacks column(s) {', '.join(missing)} (has {', '.join(header)})")
     try:
         data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
-    except ValueError as exc:
+    except (ValueError, UnicodeDecodeError) as exc:
         raise DriveDataError(f"{path}: not a numeric CSV: {exc}") from None
     if data.shape[0] < 2 or data.shape[1] != len(header):
         raise DriveDataError(f"{path}: need >= 2 rows of {len(header)} columns, got shape {data.shape}")
     if not np.all(np.isfinite(data)):
         raise DriveDataError(f"{path}: non-finite values in the ground truth")
+    if np.abs(data).max() > MAX_TRUTH_VALUE:
+        raise DriveDataError(f"{path}: a value beyond {MAX_TRUTH_VALUE:g} (times s, positions m and speeds m/s in "
+                             "a local frame are far smaller)")
     col = {name: data[:, header.index(name)] for name in TRUTH_COLUMNS}
     try:
         return Truth.from_seconds(col["t_s"], col["east_m"], col["north_m"], col["v_east_mps"], col["v_north_mps"])
@@ -129,6 +140,10 @@ def load_drive(path: str | Path, profile: str | Path = DEFAULT_PROFILE) -> Drive
     if t1 < truth.t_ns[0] or t0 > truth.t_ns[-1]:
         raise DriveDataError(f"{root}: the CAN log ({t0 * 1e-9:.1f}-{t1 * 1e-9:.1f} s) and the ground truth "
                              f"({truth.t_ns[0] * 1e-9:.1f}-{truth.t_ns[-1] * 1e-9:.1f} s) do not overlap in time")
+    overlap_ns = min(t1, int(truth.t_ns[-1])) - max(t0, int(truth.t_ns[0]))
+    if overlap_ns < MIN_TRUTH_COVER * (t1 - t0):  # a truncated truth would score a few metres as a whole drive
+        raise DriveDataError(f"{root}: the ground truth covers {overlap_ns * 1e-9:.1f} s of the CAN log's "
+                             f"{(t1 - t0) * 1e-9:.1f} s (at least {MIN_TRUTH_COVER:.0%} needed)")
     return Drive(root, prof, samples, truth)
 
 

@@ -10,6 +10,9 @@ import typer
 
 from road_db.models import RoadDatabase
 
+_PLOT_SUFFIXES = (".png", ".svg", ".pdf")
+"""What `roaddb plot --output` writes (matplotlib picks the format by the name)."""
+
 app = typer.Typer(no_args_is_help=True, help="The onboard lane geometry database.")
 
 FileArg = Annotated[Path, typer.Argument(help="road database JSON file", show_default=False)]
@@ -77,6 +80,11 @@ def plot(
     from road_db.formats.json import load_road_db
     from road_db.index import RoadIndex
 
+    if output.is_dir():
+        raise ValueError(f"--output {output}: is a directory (give a file name, e.g. {output / 'roads.png'})")
+    if output.suffix.lower() not in _PLOT_SUFFIXES:
+        raise ValueError(f"--output {output}: give a file name ending in {', '.join(_PLOT_SUFFIXES)} "
+                         "(the format comes from it)")
     index = RoadIndex.build(load_road_db(file))
     area = None if bbox is None else _parse_bbox(bbox)
     if around is not None:

@@ -11,6 +11,9 @@ import typer
 
 from cvis.errors import CliError
 
+MAX_DURATION_S = 86_400.0
+"""The longest run `cvis sim run --duration` takes (a day of simulated time)."""
+
 app = typer.Typer(no_args_is_help=True, help="The vehicle simulator with ground truth.")
 
 
@@ -81,6 +84,10 @@ def run_cmd(
         raise CliError(f"--truth-format {truth_format!r}: use npz, csv or npz,csv")
     if report not in ("on", "off"):
         raise CliError(f"--report {report!r}: use on or off")
+    if duration is not None and not duration <= MAX_DURATION_S:  # also NaN and inf
+        raise CliError(f"--duration {duration:g}: at most {MAX_DURATION_S:g} s")
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {out}: exists and is not a directory")
     index = RoadIndex.build(load_road_db(road_db or default_db_path()))
     prof = find_profile(profile)
     scen = build_scenario(scenario, index, seed, sensors=sensors, profile=prof.name, **_parse_options(option))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -107,6 +108,8 @@ def test_paper_plots_are_png_files(paper_run: tuple[subprocess.CompletedProcess[
     (("paper", "--only", "field3"), "error: --only 'field3': unknown row(s) field3"),
     (("paper", "--workers", "0"), "error: --workers 0: must be between 1 and 16"),
     (("real", "/nonexistent/drive"), "error: /nonexistent/drive: no such drive directory"),
+    (("paper", "--json", "/tmp"), "error: --json /tmp: is a directory (give a file name)"),  # before any run
+    (("paper", "--json", "/etc/hostname/x.json"), "error: --json /etc/hostname/x.json: /etc/hostname is not a dir"),
 ])
 def test_bad_arguments_exit_2_with_an_error(args: tuple[str, ...], message: str) -> None:
     proc = _eval(*args, timeout=60)
@@ -163,3 +166,28 @@ def test_real_drive_json_matches_the_evaluation_and_plots(rav4_dir: Path, tmp_pa
     assert data["path_length_m"] == pytest.approx(1011.0, abs=2.0)
     for name in ("real_drive_100m.png", "real_drive_250m.png"):
         assert (tmp_path / "plots" / name).read_bytes().startswith(PNG_MAGIC)
+
+
+def _drive_copy(rav4_dir: Path, tmp_path: Path, truth: bytes) -> Path:
+    drive = tmp_path / "drive"
+    drive.mkdir(parents=True)
+    (drive / "can0.log").symlink_to(rav4_dir / "can0.log")
+    (drive / "ground_truth.csv").write_bytes(truth)
+    return drive
+
+
+def test_real_refuses_a_truth_that_is_not_utf8_too_short_or_absurd(rav4_dir: Path, tmp_path: Path) -> None:
+    from obu.eval_real import DriveDataError, load_drive
+
+    lines = (rav4_dir / "ground_truth.csv").read_bytes().splitlines(keepends=True)
+    cases = {
+        "not_utf8": lines[0] + b"\xe9" + b"".join(lines[1:]),
+        "two_rows": b"".join(lines[:3]),  # 0.05 s of truth: the goals would "pass" on it
+        "absurd": lines[0] + b"".join(lines[1:5]) + b",".join([b"1e300"] * 7) + b"\n",
+    }
+    expect = {"not_utf8": "cannot read the ground truth", "two_rows": "s of the CAN log's 60.0 s (at least 80% needed)",
+              "absurd": "a value beyond 1e+10"}
+    for name, data in cases.items():
+        drive = _drive_copy(rav4_dir, tmp_path / name, data)
+        with pytest.raises(DriveDataError, match=re.escape(expect[name])):
+            load_drive(drive)

@@ -36,6 +36,7 @@ REPO = Path(__file__).resolve().parents[2]
     (["--worker-tick-ms", "2"], "error: --worker-tick-ms: 2 ms: must be in [5, 200] ms"),
     (["--streams", "sumo"], "error: --streams: 'sumo': one of auto, corridor, topology"),
     (["--road-db", "/nonexistent/db.json"], "error: --road-db: no such file /nonexistent/db.json"),
+    (["--out", "/tmp"], "error: --out /tmp: is a directory (give a file name)"),  # before the run, not after
 ])
 def test_bad_options_are_named(args: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
     assert cvis_main(["loadtest", *args]) == 2

@@ -101,3 +101,11 @@ def test_python_dash_m_road_db() -> None:
                          text=True, timeout=60, check=False)
     assert res.returncode == 0, res.stderr
     assert res.stdout.startswith("ok: 16 sections")
+
+
+@pytest.mark.parametrize("name", ["", "noext", "roads.txt"])
+def test_plot_needs_a_file_name_with_a_picture_suffix(tmp_path: Path, name: str) -> None:
+    target = tmp_path / name if name else tmp_path  # "" : the directory itself
+    res = run("plot", str(default_db_path()), "-o", str(target))
+    assert res.returncode == 2 and res.stderr.startswith(f"error: --output {target}: "), res.stderr
+    assert not list(tmp_path.parent.glob(f"{tmp_path.name}*.png")) and not list(tmp_path.glob("*.png"))

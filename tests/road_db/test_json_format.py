@@ -56,6 +56,27 @@ def test_schema_error_names_file_and_field_path(corridor_db: RoadDatabase, tmp_p
     assert isinstance(err.value, ValueError)
 
 
+@pytest.mark.parametrize("where", ["centre_offset", "rsu_position", "signal_offset", "connection_path"])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_a_value_that_is_not_finite_is_refused_where_it_is(corridor_db: RoadDatabase, tmp_path: Path, where: str,
+                                                           bad: float) -> None:
+    """NaN passes every bound check (each comparison is false): refused by the schema, not found later by a crash."""
+    def spoil(d: dict[str, Any]) -> None:
+        if where == "centre_offset":
+            d["sections"][0]["lanes"][0]["centre_offset_m"] = bad
+        elif where == "rsu_position":
+            d["rsus"][0]["position"] = [bad, 0.0]
+        elif where == "signal_offset":
+            next(i for i in d["intersections"] if i.get("signal_plan"))["signal_plan"]["offset_s"] = bad
+        else:
+            next(c for i in d["intersections"] for c in i["connections"] if c.get("path"))["path"][0] = [bad, 0.0]
+
+    path = tmp_path / "db.json"
+    path.write_text(_broken(corridor_db, spoil), encoding="utf-8")
+    with pytest.raises(RoadDbError, match="Input should be a finite number"):
+        load_road_db(path)
+
+
 def test_every_schema_error_is_listed(corridor_db: RoadDatabase) -> None:
     def change(d: dict[str, Any]) -> None:
         d["loops"][3]["s_m"] = -1.0

@@ -58,6 +58,13 @@ def test_cli_rejects_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert "--sensors 'bad'" in capsys.readouterr().err
     assert run_cli(app, ["run", "--scenario", "turn", "--out", str(tmp_path), "--option", "turn=up"]) == 2
     assert "turn must be 'left' or 'right'" in capsys.readouterr().err
+    out = tmp_path / "never"
+    assert run_cli(app, ["run", "--scenario", "corridor", "--out", str(out), "--duration", "inf", "-q"]) == 2
+    assert "--duration inf: at most 86400 s" in capsys.readouterr().err and not out.exists()  # nothing half-written
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    assert run_cli(app, ["run", "--scenario", "corridor", "--out", str(a_file), "-q"]) == 2
+    assert f"--out {a_file}: exists and is not a directory" in capsys.readouterr().err
 
 
 def test_python_m_sim_help() -> None:
