@@ -317,13 +317,13 @@ def start_sumo(work: Path, port: int) -> subprocess.Popen[bytes]:
     )  # fmt: skip
 
 
-@pytest.mark.sumo
-def test_traci_source_reads_a_running_sumos_induction_loops(sumo_world: Path) -> None:
+def _traci_run(sumo_world: Path, epoch: int) -> tuple[str, list[SourceEvent], list[float]]:
+    """A TraciSource on ``loopA`` of a running SUMO, polled to SUMO's end: (the loop's RSU, the events, the times
+    SUMO's instant loop saw vehicles enter, s)."""
     db = import_sumo(sumo_world / "grid.net.xml", sumo_world / "det.add.xml")
     loop = next(lp for lp in db.loops if lp.id == "loopA")
     port = free_tcp_port()
     sumo = start_sumo(sumo_world, port)
-    epoch = 1_800_000_000_000_000_000
     src = TraciSource("127.0.0.1", port, ["loopA"], rsu_id=loop.rsu_id, realtime=False, epoch_ns=epoch)
     events: list[SourceEvent] = []
     try:
@@ -337,6 +337,13 @@ def test_traci_source_reads_a_running_sumos_induction_loops(sumo_world: Path) ->
     assert rc == 0 and src.done
     truth = [float(e.attrib["time"]) for e in ET.parse(sumo_world / "inst.out.xml").getroot().iter("instantOut")
              if e.attrib["state"] == "enter"]
+    return loop.rsu_id, events, truth
+
+
+@pytest.mark.sumo
+def test_traci_source_reads_a_running_sumos_induction_loops(sumo_world: Path) -> None:
+    epoch = 1_800_000_000_000_000_000
+    rsu_id, events, truth = _traci_run(sumo_world, epoch)
     acts = [e.actuation for e in events if e.actuation is not None]
     ons = [a.on_time_ns for a in acts if a.off_time_ns is None]
     assert len(truth) == 5 and len(ons) == 5
@@ -345,31 +352,15 @@ def test_traci_source_reads_a_running_sumos_induction_loops(sumo_world: Path) ->
     offs = [a for a in acts if a.off_time_ns is not None]  # the off updates: same on time, with the off time
     assert [a.on_time_ns for a in offs] == ons
     assert all(0.2 < (a.occupancy_s or 0) < 0.6 for a in offs)  # 7 m (car + loop) at ~14 m/s
-    assert {a.loop_id for a in acts} == {"loopA"} and {a.rsu_id for a in acts} == {loop.rsu_id}
+    assert {a.loop_id for a in acts} == {"loopA"} and {a.rsu_id for a in acts} == {rsu_id}
 
 
 @pytest.mark.sumo
 def test_traci_vehicles_whose_times_map_beyond_int64_are_problem_events(sumo_world: Path) -> None:
     """An epoch 5 s before the end of int64 ns: the vehicles over the loop before SUMO time 5 s (at 1.70 s and 3.91 s)
     are actuations, the later ones (5.77 s, ...) ``bad_time`` problems; the source runs SUMO to its end."""
-    db = import_sumo(sumo_world / "grid.net.xml", sumo_world / "det.add.xml")
-    loop = next(lp for lp in db.loops if lp.id == "loopA")
-    port = free_tcp_port()
-    sumo = start_sumo(sumo_world, port)
     epoch = INT64_MAX - 5 * S
-    src = TraciSource("127.0.0.1", port, ["loopA"], rsu_id=loop.rsu_id, realtime=False, epoch_ns=epoch)
-    events: list[SourceEvent] = []
-    try:
-        src.start(None, epoch)
-        deadline = time.monotonic() + 30
-        while not src.done and time.monotonic() < deadline:
-            events += src.poll(epoch)
-    finally:
-        src.close()
-        rc = sumo.wait(timeout=30)
-    assert rc == 0 and src.done
-    truth = [float(e.attrib["time"]) for e in ET.parse(sumo_world / "inst.out.xml").getroot().iter("instantOut")
-             if e.attrib["state"] == "enter"]
+    _, events, truth = _traci_run(sumo_world, epoch)
     assert len(truth) == 5 and truth[1] < 4.5 < 5.5 < truth[2]
     ons = [e.actuation.on_time_ns for e in events if e.actuation is not None and e.actuation.off_time_ns is None]
     assert len(ons) == 2
