@@ -283,7 +283,13 @@ def build_scenario(name: str, index: RoadIndex, seed: int = 0, **options: Any) -
         fn = SCENARIOS[name]
     except KeyError:
         raise ValueError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}") from None
-    return fn(index, seed, **options)
+    try:
+        return fn(index, seed, **options)
+    except (TypeError, ValueError) as exc:  # e.g. int("abc") of an option: say which options were given
+        given = ", ".join(f"{k}={v!r}" for k, v in options.items() if k not in ("sensors", "profile"))
+        if not given or str(exc).startswith(f"scenario {name!r}"):
+            raise
+        raise ValueError(f"scenario {name!r} with option(s) {given}: {exc}") from None
 
 
 def with_sensors(scenario: Scenario, sensors: SensorConfig) -> Scenario:

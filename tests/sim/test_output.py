@@ -58,6 +58,9 @@ def test_cli_rejects_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert "--sensors 'bad'" in capsys.readouterr().err
     assert run_cli(app, ["run", "--scenario", "turn", "--out", str(tmp_path), "--option", "turn=up"]) == 2
     assert "turn must be 'left' or 'right'" in capsys.readouterr().err
+    bad_option = ["--option", "lane_changes=abc"]
+    assert run_cli(app, ["run", "--scenario", "corridor", "--out", str(tmp_path), *bad_option]) == 2
+    assert "scenario 'corridor' with option(s) lane_changes='abc': invalid literal" in capsys.readouterr().err
     out = tmp_path / "never"
     assert run_cli(app, ["run", "--scenario", "corridor", "--out", str(out), "--duration", "inf", "-q"]) == 2
     assert "--duration inf: at most 86400 s" in capsys.readouterr().err and not out.exists()  # nothing half-written
