@@ -283,6 +283,11 @@ def load_scenario(index: RoadIndex, seed: int = 0, **options: Any) -> Scenario:
     duration_s = float(opts.get("duration_s", 60.0))
     corridor = uses_corridor_streams(index, str(opts.get("streams", "auto")))
     lanes = _lanes_option(opts.get("lanes"))
+    if lanes is not None:
+        have = {la.index for sec in index.db.sections for la in sec.lanes}
+        if not lanes & have:
+            raise ValueError(f"scenario 'load': lanes {sorted(lanes)}: no lane of {index.db.name or 'this database'} "
+                             f"has such an index (0 = rightmost; its lanes have {', '.join(map(str, sorted(have)))})")
     _check(opts, n, duration_s, corridor)
     plan = _Planner(index, seed, opts, lanes)
     placed = _corridor_traffic(plan, n, duration_s - float(opts["tail_s"])) if corridor else \

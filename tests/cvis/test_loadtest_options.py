@@ -24,6 +24,8 @@ REPO = Path(__file__).resolve().parents[2]
 @pytest.mark.parametrize(("args", "message"), [
     (["--headway-s", "0.5"], "error: --headway-s: 0.5 s: must be in [0.8, 4] s"),
     (["--lanes", "0,x"], "error: --lanes: 'x' is not a lane index"),
+    (["--lanes", "9", "--duration", "10", "--vehicles", "5"],
+     "lanes [9]: no lane of cvis urban corridor (Main Rd, I1-I2, lane drop, curve) has such an index"),
     (["--rate-hz", "5"], "error: --rate-hz: 5 Hz: the CAN sample rate must be in [10, 100] Hz"),
     (["--report-rate-hz", "0"], "error: --report-rate-hz: 0 Hz: must be in [0.1, 50] Hz"),
     (["--sweep", "10,abc"], "error: --sweep: 'abc' is not a number of vehicles"),

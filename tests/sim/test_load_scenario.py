@@ -100,8 +100,8 @@ def test_bad_options_and_databases_that_cannot_host_the_traffic_are_named(tmp_pa
         load_scenario(CORRIDOR, 0, vehicles=5, streams="sumo")
     with pytest.raises(ValueError, match="corridor streams are written for the bundled corridor"):
         load_scenario(RING, 0, vehicles=5, streams="corridor")
-    with pytest.raises(ValueError, match=r"only 0 of 5 cars fit"):
-        load_scenario(CORRIDOR, 0, vehicles=5, lanes=[7])
+    with pytest.raises(ValueError, match=r"lanes \[7\]: no lane of .* has such an index .*its lanes have 0, 1, 2"):
+        load_scenario(CORRIDOR, 0, vehicles=5, lanes=[7])  # was "only 0 of 5 cars fit": blamed the duration
     with pytest.raises(ValueError, match=r"only \d+ of 2000 cars fit in 30 s .*start-hint rule"):
         load_scenario(RING, 0, vehicles=2000, duration_s=30.0)
     bare = RoadDatabase(name="one road", sections=[Section(
