@@ -228,7 +228,8 @@ class Projector:
         if len(idx) == 0:
             return None
         near = self._nearest(x_m, y_m, idx)
-        u, rx, ry, d2, sec = near[1], near[2], near[3], near[5], near[6]
+        u, rx, ry, d2 = near[1], near[2], near[3], near[5]
+        sec: np.ndarray = near[6]  # section indices (integers)
         bounds = np.flatnonzero(np.diff(sec)) + 1
         starts = np.concatenate(([0], bounds))
         finite = math.isfinite(x_m) and math.isfinite(y_m) and (heading_rad is None or math.isfinite(heading_rad))
