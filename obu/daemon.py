@@ -30,7 +30,10 @@ for ``can_silence_s`` (before the first sample it is not held). Reports are made
 ``1 / report_rate_hz`` on the CAN time base: when a sample later than the next grid time arrives, the report for
 that grid time is made (after every input before it) and published, so report times are CAN sample times. When no
 sample came for ``can_silence_s`` (monotonic clock), reports go on from the clock, at the grid time now (the tracker
-flags ``can_timeout`` and degrades then loses the status).
+flags ``can_timeout`` and degrades then loses the status). A CAN time line that steps back (the receive clock set
+back by more than the profile's jump limit, :mod:`obu.can.decoder`) restarts the tracker's time line from its pose
+(:meth:`obu.tracker.Tracker.restart_time_line`) and the report grid; calibrations received on the old line are
+dropped (``calibrations_dropped_time_line``).
 
 On the network, for vehicle ``V``
 ---------------------------------
@@ -46,7 +49,8 @@ On the network, for vehicle ``V``
   ``queue_high_water``, ``queue_overflow``, the decisions by reason ``decision_<decision>_<reason>``, the CAN
   decoder's ``can_*``, the feed's ``feed_*``, the state file's ``state_*``); flags ``status_<status>``,
   ``no_router``, ``can_silent``, ``replay_done``, ``listening_all``, ``can_log_damaged`` (a replayed log's bad lines
-  skipped: ``feed_bad_lines``, ``feed_read_errors``), ``can_time_outliers`` (frames far ahead of the time line);
+  skipped: ``feed_bad_lines``, ``feed_read_errors``), ``can_time_outliers`` (frames far ahead of the time line),
+  ``can_time_stepped_back`` (the time line restarted);
 * calibration subscriptions ``cvis/v1/calibration/{section}/*`` for the sections of
   :func:`obu.subscriptions.sections_to_subscribe` around the matched section, re-declared (new ones first, so there
   is no gap) when the reported section changes. Before the first matched section: the start hint's section and
@@ -64,7 +68,6 @@ lost (the position stream only ever needs the newest).
 from __future__ import annotations
 
 import logging
-import re
 import threading
 import time
 from collections.abc import Callable
@@ -82,18 +85,18 @@ from obu.can.replay_bus import ReplayBus
 from obu.can.source import CanSettings, can_filters_for, open_bus
 from obu.can_feed import FeedError, FeedOpener, LogFeed, log_offset_ns, open_log_feed
 from obu.daemon_inbox import BadInput, Inbox, InboxItem, QueuedCalibration
+from obu.daemon_status import gather_counters, heartbeat_flags
 from obu.daemon_subscriptions import CalibrationSubscriptions
 from obu.profile import VehicleProfile
 from obu.report_outbox import ReportOutbox
-from obu.sample import MotionSample
+from obu.sample import FLAG_TIME_STEP, MotionSample
 from obu.settings import ObuSettings, apply_start_pose, tracker_config
 from obu.state_file import StateKeeper
 from obu.tracker import Method, Tracker
 from protocol.codec import encode
-from protocol.ids import MAX_FLAGS
 from protocol.keys import alive_key, latest_key, status_key
 from protocol.position import PositionReport
-from protocol.status import MAX_COUNTERS, Heartbeat
+from protocol.status import Heartbeat
 from road_db.index import RoadIndex
 
 __all__ = ["DaemonError", "ObuDaemon", "open_session"]
@@ -110,10 +113,6 @@ _MAX_CAL_WAIT_NS = 2_000_000_000
 
 class DaemonError(RuntimeError):
     """The daemon cannot start: the message names the setting and the problem."""
-
-
-def _counter_name(name: str) -> str:
-    return re.sub(r"[^a-z0-9_]", "_", name.lower())[:64]
 
 
 class ObuDaemon:
@@ -149,7 +148,7 @@ class ObuDaemon:
         self.counters: dict[str, int] = dict.fromkeys((
             "reports_published", "reports_from_clock", "reports_skipped", "publish_errors", "heartbeats_sent",
             "latest_queries", "bad_payloads", "key_mismatches", "queue_high_water", "queue_overflow",
-            "subscription_changes", "router_reconnects",
+            "subscription_changes", "router_reconnects", "calibrations_dropped_time_line",
         ), 0)
         self._logged: dict[str, int] = {}
         self._inbox = Inbox(settings.queue_size, clock_ns, max_batch=_MAX_BATCH)
@@ -358,14 +357,15 @@ class ObuDaemon:
             else:
                 self._bad(item)
         cals.sort(key=lambda c: c.received_at_ns)
-        tracker = self.tracker
         ci = 0
         for sample in samples:
+            if sample.flags & FLAG_TIME_STEP:  # the clock was set back: a new time line
+                cals = cals[:ci] + self._restart_time_line(sample.t_ns, cals[ci:])
             while ci < len(cals) and cals[ci].received_at_ns < sample.t_ns:
-                tracker.on_calibration(cals[ci].msg, cals[ci].received_at_ns)
+                self.tracker.on_calibration(cals[ci].msg, cals[ci].received_at_ns)
                 ci += 1
             self._report_until(sample.t_ns)
-            tracker.on_sample(sample)
+            self.tracker.on_sample(sample)
         if samples:
             self._last_sample_mono = self._mono()
             self._any_sample = True
@@ -377,8 +377,21 @@ class ObuDaemon:
                         and len(self._held) < _MAX_BATCH:
                     self._held.append(cal)
                 else:
-                    tracker.on_calibration(cal.msg, cal.received_at_ns)
+                    self.tracker.on_calibration(cal.msg, cal.received_at_ns)
         self._log_outcomes()
+
+    def _restart_time_line(self, t_ns: int, cals: list[QueuedCalibration]) -> list[QueuedCalibration]:
+        """The CAN time line stepped back to ``t_ns`` (:meth:`obu.tracker.Tracker.restart_time_line`): the tracker
+        and the report grid restart; of ``cals`` (not yet fed) those received more than 2 s after ``t_ns`` are on
+        the old line and dropped (``calibrations_dropped_time_line``); the others are returned."""
+        self._log_outcomes()
+        self.tracker.restart_time_line(t_ns)
+        self._next_report_ns = None
+        keep = [c for c in cals if c.received_at_ns <= t_ns + _MAX_CAL_WAIT_NS]
+        self.counters["calibrations_dropped_time_line"] += len(cals) - len(keep)
+        log.warning("CAN time stepped back (the receive clock was set back): time line restarted at %d, pose "
+                    "kept, acquiring until the next crossing", t_ns)
+        return keep
 
     def _bad(self, item: BadInput) -> None:
         name = "key_mismatches" if item.code == "key_mismatch" else "bad_payloads"
@@ -471,47 +484,22 @@ class ObuDaemon:
         """Every counter of the daemon, its tracker, CAN listener and decoder, feed and state file."""
         self.counters["queue_overflow"] = self._inbox.overflow
         self.counters["queue_high_water"] = self._inbox.high_water
-        out: dict[str, int] = {}
-        listener = self._listener.counters()
-        out["frames"] = listener.pop("listener_frames")
-        for name, value in listener.items():
-            out[_counter_name(f"can_{name}")] = value
-        tracker = self.tracker.counters
-        for name, value in tracker.items():
-            if "." in name:
-                out[_counter_name(f"decision_{name}")] = value
-            else:
-                out[_counter_name(name)] = value
-        if self.feed is not None:
-            out.update(self.feed.counters)
-        if self.state is not None:
-            out.update(self.state.counters)
-        out.update(self.counters)
-        out["bad_messages"] = tracker["bad_messages"] + self.counters["bad_payloads"] + self.counters["key_mismatches"]
-        return {k: max(int(v), 0) for k, v in list(out.items())[:MAX_COUNTERS]}
+        return gather_counters(daemon=self.counters, listener=self._listener.counters(), tracker=self.tracker.counters,
+                               feed=None if self.feed is None else self.feed.counters,
+                               state=None if self.state is None else self.state.counters)
 
     def heartbeat(self) -> Heartbeat:
         """The status now (see the module docstring for the counters and flags)."""
-        flags: list[str] = []
-        if self.latest is not None:
-            flags.append(f"status_{self.latest.status.value}")
-        if not self._link_up:
-            flags.append("no_router")
-        if self._mono() - self._last_sample_mono >= self._silence_s:
-            flags.append("can_silent")
-        if self.feed is not None and self.feed.done:
-            flags.append("replay_done")
-        if self._subs.listening_all:
-            flags.append("listening_all")
         counters = self.all_counters()
-        if counters.get("feed_bad_lines", 0) or counters.get("feed_read_errors", 0):
-            flags.append("can_log_damaged")  # bad lines skipped, or a reader that could not go on
-        if counters.get("can_time_outliers", 0):
-            flags.append("can_time_outliers")  # frames stamped far ahead of the time line, dropped
+        flags = heartbeat_flags(counters, status=None if self.latest is None else self.latest.status.value,
+                                link_up=self._link_up,
+                                can_silent=self._mono() - self._last_sample_mono >= self._silence_s,
+                                replay_done=self.feed is not None and self.feed.done,
+                                listening_all=self._subs.listening_all)
         return Heartbeat(
             sender_id=self.vehicle_id, seq=self._next_seq(), sent_at_ns=self._clock_ns(), role="obu",
-            uptime_s=max(self._mono() - self._t0_mono, 0.0), counters=counters,
-            flags=tuple(flags[:MAX_FLAGS]), software_version=SOFTWARE_VERSION,
+            uptime_s=max(self._mono() - self._t0_mono, 0.0), counters=counters, flags=flags,
+            software_version=SOFTWARE_VERSION,
         )
 
     def _serve(self) -> None:

@@ -24,6 +24,7 @@ is what runs on the road.
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import logging
 import os
@@ -34,7 +35,7 @@ from pathlib import Path
 from obu.can.decoder import FrameDecoder
 from obu.can.source import iter_log_samples
 from obu.profile import VehicleProfile
-from obu.sample import MotionSample
+from obu.sample import FLAG_TIME_STEP, MotionSample
 from obu.tracker import Tracker
 from protocol.calibration import CalibrationMessage
 from protocol.codec import decode_calibration, encode
@@ -105,11 +106,15 @@ def run_replay(
 ) -> Iterator[PositionReport]:
     """Merge samples and calibrations by time through ``tracker``; yield its reports at ``rate_hz`` (pure).
     ``hears``: whether the vehicle receives a message when it is due (e.g. the daemon's section subscriptions,
-    which follow the reports yielded so far); a message it does not hear is dropped."""
+    which follow the reports yielded so far); a message it does not hear is dropped. A sample flagged
+    FLAG_TIME_STEP (the log's clock was set back) restarts the tracker's time line and the report grid
+    (:meth:`obu.tracker.Tracker.restart_time_line`), and the messages due after its time are delivered (again) on
+    the new line: a clock set back was wrong before, so those delivered early on the old line are the new line's."""
     if not rate_hz > 0.0:
         raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
     period_ns = max(round(1e9 / rate_hz), 1)
     queue = sorted(calibrations, key=lambda m: m.sent_at_ns)
+    due_ns = [m.sent_at_ns + latency_ns for m in queue]
     qi = 0
     next_report: int | None = None
     last_t: int | None = None
@@ -127,6 +132,10 @@ def run_replay(
 
     for sample in samples:
         t = sample.t_ns
+        if sample.flags & FLAG_TIME_STEP:
+            tracker.restart_time_line(t)
+            next_report, last_t = None, None
+            qi = min(qi, bisect.bisect_left(due_ns, t))
         if next_report is None:
             next_report = -(-t // period_ns) * period_ns
         while next_report < t:

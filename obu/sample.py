@@ -18,6 +18,9 @@ FLAG_GAP = 1 << 1
 """The time since the previous sample exceeds the configured gap limit: integration across it is unreliable."""
 FLAG_STALE_YAW_RATE = 1 << 2
 """The yaw rate is older than the freshness limit."""
+FLAG_TIME_STEP = 1 << 3
+"""The time line stepped back before this sample (the receive clock was set back): its time is earlier than the
+previous sample's, and everything timed on the old line is void (:class:`obu.can.decoder.FrameDecoder`)."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -129,28 +129,35 @@ class Tracker:
         self.geometry = profile.geometry
         self.method = Method(method)
         self.vehicle_id = vehicle_id
-        self.config = cfg = config if config is not None else TrackerConfig()
+        self.config = config if config is not None else TrackerConfig()
+        self.counters: dict[str, int] = dict.fromkeys(
+            ("samples", "samples_stale_steering", "samples_gap", "calibrations_received", "calibrations_accepted",
+             "calibrations_rejected", "calibrations_ambiguous", "bad_messages", "duplicates", "fixes_applied",
+             "fixes_rejected_by_reckoner", "pending_dropped", "reports", "own_fixes", "time_line_restarts"), 0)
+        self._seq = 0
+        self._carried_outcomes: list[CalibrationOutcome] = []  # decided before a time-line restart, not drained
+        self._build_core(params)
+
+    def _build_core(self, params: LearnedParams | None) -> None:
+        """The reckoner, matcher, map aiding and association queue, and the time-line state, all new (the counters
+        and the report numbering are kept)."""
+        cfg = self.config
         self._reckoner: Reckoner | PaperReckoner
         if self.method is Method.OURS:
             self._reckoner = Reckoner(self.geometry, cfg.reckoner, params)
         else:
             self._reckoner = PaperReckoner(self.geometry)
-        self._matcher = MapMatcher(index, cfg.matching)
+        self._matcher = MapMatcher(self.index, cfg.matching)
         self._aider: MapAider | None = None
         if self.method is Method.OURS and cfg.map_aid.enabled:
-            self._aider = MapAider(index, self.geometry, cfg.map_aid)
+            self._aider = MapAider(self.index, self.geometry, cfg.map_aid)
         self._calibrated = False
-        self._seq = 0
         self._now_ns = -1
         self._last_sample_ns: int | None = None
         self._last_flags = 0
         self._provenance: _Provenance | None = None
         self._report_flags: set[str] = set()
-        self.counters: dict[str, int] = dict.fromkeys(
-            ("samples", "samples_stale_steering", "samples_gap", "calibrations_received", "calibrations_accepted",
-             "calibrations_rejected", "calibrations_ambiguous", "bad_messages", "duplicates", "fixes_applied",
-             "fixes_rejected_by_reckoner", "pending_dropped", "reports", "own_fixes"), 0)
-        self._queue = AssociationQueue(index, self.geometry, self._reckoner, cfg, self.counters,
+        self._queue = AssociationQueue(self.index, self.geometry, self._reckoner, cfg, self.counters,
                                        paper=self.method is Method.PAPER, on_applied=self._applied,
                                        on_not_accepted=self._flag_not_accepted)
 
@@ -215,8 +222,46 @@ class Tracker:
                               source_id=source_id, loop_id=loop_id)
         self._process()
 
+    def restart_time_line(self, t_ns: int) -> None:
+        """The time line stepped back to ``t_ns`` (the receive clock was set back: the sample flag
+        :data:`obu.sample.FLAG_TIME_STEP`); call it before that sample. Every time held so far is on the old line,
+        so the core starts afresh on the new one; method ``ours`` keeps its learned parameters and its pose as a
+        start pose (rear-axle centre, heading, sigmas from its covariance, along the heading widened by the speed
+        times the profile's gap limit: the time between the two lines' samples is unknown), so that the next
+        crossing is gated on it. Reports are ``acquiring`` until a crossing is accepted; the first carries the flag
+        ``time_line_restarted``. Calibrations still queued are decided first on the old line as at the end of a
+        replay (:meth:`flush`: one the old samples cannot decide is rejected ``undecided_at_end``), so every
+        message still has its one outcome; the counters go on."""
+        self.flush(self._now_ns)
+        self._carried_outcomes += self._queue.drain()
+        old = self._reckoner
+        st = old.state() if isinstance(old, Reckoner) and old.initialised else None
+        params = old.learned() if isinstance(old, Reckoner) else None
+        aid_counters = dict(self._aider.counters) if self._aider is not None else {}
+        if self._aider is not None:
+            self.counters.update(aid_counters)
+        self.counters["time_line_restarts"] += 1
+        self._build_core(params)
+        if self._aider is not None:
+            self._aider.counters.update(aid_counters)
+        self._report_flags.add("time_line_restarted")
+        if st is None:
+            return
+        c, s = math.cos(st.heading_rad), math.sin(st.heading_rad)
+        xx, xy, _, _, yy, _, _, _, hh = st.cov_xy_h
+        var_along = c * c * xx + 2.0 * c * s * xy + s * s * yy
+        var_across = s * s * xx - 2.0 * c * s * xy + c * c * yy
+        unknown_m = abs(st.speed_mps) * self.profile.limits.gap_limit_s
+        self.set_start_pose(t_ns, st.x_m, st.y_m, st.heading_rad,
+                            sigma_along_m=math.sqrt(max(var_along, 0.0) + unknown_m**2 + 1e-6),
+                            sigma_across_m=math.sqrt(max(var_across, 0.0) + 1e-6),
+                            sigma_heading_rad=math.sqrt(max(hh, 0.0) + 1e-8))
+
     def drain_outcomes(self) -> list[CalibrationOutcome]:
         """The outcomes decided since the last call (every message ends up here exactly once, duplicates too)."""
+        if self._carried_outcomes:
+            carried, self._carried_outcomes = self._carried_outcomes, []
+            return carried + self._queue.drain()
         return self._queue.drain()
 
     def flush(self, t_ns: int) -> None:

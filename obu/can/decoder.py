@@ -14,9 +14,15 @@ counted at the first failure:
    next one, which either confirms it (``time_jumps``: that next one is emitted, with FLAG_GAP; the held one is not)
    or shows it a lone outlier (``time_outliers``: dropped, the time line unchanged); any other frame that far ahead
    of the last sample is dropped as ``time_outliers``. Without this, one frame stamped an hour ahead would make
-   every good frame of that hour ``out_of_order``. Not handled: a receive clock that steps *back* by more than that
-   (every frame is then ``out_of_order`` until the clock passes its old time) -- bus timestamps want a monotonic
-   or disciplined clock.
+   every good frame of that hour ``out_of_order``.
+7. a step back in time: a speed frame more than ``limits.jump_limit_s`` before the last sample is held likewise;
+   the next speed frame either confirms a new time line (at most that far after the held one and not before it:
+   the receive clock was set back, e.g. stepped by NTP; ``time_steps_back``) or shows it a lone outlier
+   (``time_outliers``). On a new time line every time held from the old one is forgotten (the other messages'
+   last times and held values: the first samples may be flagged stale) and the first sample on it carries
+   FLAG_TIME_STEP, for the tracker to restart its time line (:meth:`obu.tracker.Tracker.restart_time_line`).
+   Without this, a clock set back by an hour would make every frame of that hour ``out_of_order``. A smaller
+   step back (up to the jump limit) drops the frames until the clock has passed its old time.
 
 A frame that passes is counted ``decoded``; a rolling-counter jump is counted in ``counter_errors`` (the frame is
 kept). Each value is then checked on its own: a non-zero fault signal (``fault_flagged``, checked first), or
@@ -48,7 +54,7 @@ from obu.profile import (
     check_against_dbc,
     load_dbc,
 )
-from obu.sample import FLAG_GAP, FLAG_STALE_STEERING, FLAG_STALE_YAW_RATE, MotionSample
+from obu.sample import FLAG_GAP, FLAG_STALE_STEERING, FLAG_STALE_YAW_RATE, FLAG_TIME_STEP, MotionSample
 from obu.vehicle import VehicleGeometry
 
 __all__ = ["COUNTER_NAMES", "FrameDecoder", "steering_wheel_from_road_wheel"]
@@ -66,6 +72,7 @@ COUNTER_NAMES = (
     "out_of_order",
     "time_outliers",
     "time_jumps",
+    "time_steps_back",
     "gaps",
     "samples",
 )
@@ -153,6 +160,7 @@ class FrameDecoder:
         self._gap_ns = round(profile.limits.gap_limit_s * 1e9)
         self._jump_ns = max(round(profile.limits.jump_limit_s * 1e9), self._gap_ns)
         self._clock: list[int | None] = [None]  # the last sample's time, shared by every plan's handler
+        self._time_line = [0]  # how many times the time line stepped back (the other plans forget their times)
         self._plans: dict[int, _MessagePlan] = {}
         self._handlers: dict[int, Callable[[bytes | bytearray, int], MotionSample | None]] = {}
         for name in profile.messages:
@@ -230,7 +238,7 @@ class FrameDecoder:
             env = {"_cantools_decode": message.decode, "_names": plan.wanted}
         env.update(
             counters=self.counters, held=self._held, isfinite=math.isfinite, MotionSample=MotionSample,
-            sample_clock=self._clock,
+            sample_clock=self._clock, time_line=self._time_line,
             road_to_steering=steering_wheel_from_road_wheel, geometry=self.profile.geometry,
         )
         src = _handler_source(plan, extraction, var, self._held_fields, self._freshness_ns, self._gap_ns, env,
@@ -282,8 +290,9 @@ def _handler_source(
     time and rolling counter; for the speed message the last sample's time) lives in ``make``'s closure.
     """
     state = "last_sample_t" if plan.trigger else "last_t"
-    extra = ", jump_t" if plan.trigger else ""
-    out = ["def make():", f"    {state} = None", "    last_counter = None", "    jump_t = None", "",
+    extra = ", jump_t, back_t, stepped" if plan.trigger else ", line"
+    out = ["def make():", f"    {state} = None", "    last_counter = None", "    jump_t = back_t = None",
+           "    stepped = False", "    line = 0", "",
            "    def handler(data, t_ns):", f"        nonlocal {state}, last_counter{extra}"]
 
     def emit(line: str, depth: int = 2) -> None:
@@ -321,9 +330,33 @@ def _handler_source(
         emit(f"if {var[sig]} != {const(f'match{k}', wanted)}:")
         emit("counters['frames_skipped'] += 1", 3)
         emit("return None", 3)
-    emit(f"if {state} is not None and t_ns < {state}:")
-    emit("counters['out_of_order'] += 1", 3)
-    emit("return None", 3)
+    if jump_ns is not None and plan.trigger:  # a step back in time: a new time line once the next frame confirms it
+        emit("if last_sample_t is not None and t_ns < last_sample_t:")
+        emit(f"if last_sample_t - t_ns <= {jump_ns}:", 3)
+        emit("counters['out_of_order'] += 1", 4)
+        emit("return None", 4)
+        emit(f"if back_t is None or t_ns < back_t or t_ns - back_t > {jump_ns}:", 3)
+        emit("if back_t is not None:", 4)
+        emit("counters['time_outliers'] += 1", 5)
+        emit("back_t = t_ns", 4)
+        emit("return None", 4)
+        emit("counters['time_steps_back'] += 1", 3)
+        emit("back_t = jump_t = last_sample_t = sample_clock[0] = None", 3)
+        emit("stepped = True", 3)
+        emit("time_line[0] += 1", 3)
+        emit("for i in range(len(held)):", 3)
+        emit("held[i] = None", 4)
+        emit("elif back_t is not None:")
+        emit("counters['time_outliers'] += 1", 3)
+        emit("back_t = None", 3)
+    else:
+        if jump_ns is not None:  # the speed message's handler set a new time line: the old last time is forgotten
+            emit("if line != time_line[0]:")
+            emit("line = time_line[0]", 3)
+            emit(f"{state} = None", 3)
+        emit(f"if {state} is not None and t_ns < {state}:")
+        emit("counters['out_of_order'] += 1", 3)
+        emit("return None", 3)
     if jump_ns is not None and plan.trigger:  # a jump ahead: believed once the next speed frame confirms it
         emit("if jump_t is not None:")
         emit("if t_ns >= jump_t:", 3)
@@ -426,6 +459,10 @@ def _handler_source(
         emit(f"if last_sample_t is not None and t_ns - last_sample_t > {gap_ns}:")
         emit(f"flags |= {FLAG_GAP}", 3)
         emit("counters['gaps'] += 1", 3)
+        if jump_ns is not None:
+            emit("if stepped:")
+            emit(f"flags |= {FLAG_TIME_STEP}", 3)
+            emit("stepped = False", 3)
         emit("last_sample_t = t_ns")
         emit("sample_clock[0] = t_ns")
         emit("counters['samples'] += 1")

@@ -16,7 +16,7 @@ import pytest
 from obu.can.checksum import apply_checksum
 from obu.can.decoder import FrameDecoder, steering_wheel_from_road_wheel
 from obu.profile import ProfileError, builtin_profile_path, load_dbc, load_profile
-from obu.sample import FLAG_GAP, FLAG_STALE_STEERING, FLAG_STALE_YAW_RATE, MotionSample
+from obu.sample import FLAG_GAP, FLAG_STALE_STEERING, FLAG_STALE_YAW_RATE, FLAG_TIME_STEP, MotionSample
 
 DATA = Path(__file__).parents[2] / ".." / "shared" / "data" / "comma2k19-rav4-i280"
 RAV4_LOG = DATA / "can0.log"
@@ -272,6 +272,47 @@ def test_a_real_jump_ahead_is_taken_on_the_next_frame_as_a_gap() -> None:
     assert resumed is not None and resumed.t_ns == 5_020 * MS and resumed.flags & FLAG_GAP
     assert dec.feed(*wheels(20.0), t_ns=5_040 * MS) is not None
     assert dec.counters["time_jumps"] == 1 and dec.counters["time_outliers"] == 0 and dec.counters["gaps"] == 1
+
+
+def test_a_clock_set_back_starts_a_new_time_line_on_the_next_frame() -> None:
+    dec = FrameDecoder(SIM)  # jump_limit_s 2 s; the receive clock is set back by an hour at t = 1 h + 40 ms
+    t0 = HOUR_NS
+    dec.feed(*frame("STEERING", STEER_ANGLE=10.0), t_ns=t0 + 5 * MS)
+    assert all(dec.feed(*wheels(20.0), t_ns=t0 + t * MS) is not None for t in (0, 20, 40))
+    assert dec.feed(*wheels(20.0), t_ns=60 * MS) is None  # held: the next frame decides
+    dec.feed(*frame("STEERING", STEER_ANGLE=-5.0), t_ns=70 * MS)  # still the old line's: out of order
+    first = dec.feed(*wheels(20.0), t_ns=80 * MS)
+    assert first is not None and first.t_ns == 80 * MS and first.flags & FLAG_TIME_STEP
+    assert first.steering_wheel_angle_rad is None  # nothing held from the old line is used on the new one
+    assert first.flags & FLAG_STALE_STEERING and not first.flags & FLAG_GAP
+    dec.feed(*frame("STEERING", STEER_ANGLE=-6.0), t_ns=90 * MS)  # the new line's: taken
+    after = dec.feed(*wheels(20.0), t_ns=100 * MS)
+    assert after is not None and after.flags == FLAG_STALE_YAW_RATE  # no time step again, steering fresh
+    assert after.steering_wheel_angle_rad == pytest.approx(math.radians(-6.0), abs=1e-3)
+    c = dec.counters
+    assert c["time_steps_back"] == 1 and c["time_outliers"] == 0 and c["out_of_order"] == 1
+
+
+def test_a_lone_frame_stamped_an_hour_back_is_dropped_and_the_time_line_goes_on() -> None:
+    dec = FrameDecoder(SIM)
+    assert all(dec.feed(*wheels(20.0), t_ns=HOUR_NS + t * MS) is not None for t in (0, 20, 40))
+    assert dec.feed(*wheels(20.0), t_ns=50 * MS) is None  # held
+    after = [dec.feed(*wheels(20.0), t_ns=HOUR_NS + t * MS) for t in (60, 80)]
+    assert all(s is not None and not s.flags & FLAG_TIME_STEP for s in after)
+    # two far-back frames that disagree with each other (the second more than the jump limit after the first)
+    assert dec.feed(*wheels(20.0), t_ns=50 * MS) is None
+    assert dec.feed(*wheels(20.0), t_ns=50 * MS + 3_000 * MS) is None  # held in its turn
+    assert dec.feed(*wheels(20.0), t_ns=HOUR_NS + 100 * MS) is not None
+    assert dec.counters["time_outliers"] == 3 and dec.counters["time_steps_back"] == 0
+    assert dec.counters["out_of_order"] == 0
+
+
+def test_a_small_step_back_drops_frames_until_the_clock_passes_its_old_time() -> None:
+    dec = FrameDecoder(SIM)  # 1 s back: within the 2 s jump limit, no new time line
+    assert dec.feed(*wheels(20.0), t_ns=2_000 * MS) is not None
+    assert [dec.feed(*wheels(20.0), t_ns=t * MS) for t in (1_000, 1_020)] == [None, None]
+    assert dec.feed(*wheels(20.0), t_ns=2_020 * MS) is not None
+    assert dec.counters["out_of_order"] == 2 and dec.counters["time_steps_back"] == 0
 
 
 def test_a_steering_frame_stamped_far_ahead_does_not_hold_back_the_later_ones() -> None:

@@ -1,0 +1,95 @@
+"""A CAN log whose receive clock was an hour ahead and is set back to the right time 3 s into the drive (the log of
+``test_replay_cli``: 12 s east at 12 m/s in lane 1 of Main Rd, its own crossing of lp_e_link_1 at 5.4 s, on the
+RSUs' clock, which is the new line's): ``obu replay`` and the daemon both go on on the new time line, and the
+crossing after the step calibrates."""
+
+from __future__ import annotations
+
+import re
+import threading
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from cvis.net import ZenohSettings, zenoh_config
+from obu.daemon import ObuDaemon
+from obu.settings import load_resources, load_settings
+from protocol.codec import decode_position_report
+from protocol.position import PositionStatus
+from road_db import default_db_path
+from tests.conftest import free_tcp_port
+from tests.obu.test_replay_cli import T0_S, _calibration_line, _crossing_ns, _obu, _write_can_log, true_x
+
+HOUR_S = 3600
+STEP_S = 3.0
+"""Seconds into the drive at which the clock is set back (before the crossing at 5.4 s)."""
+_STAMP = re.compile(rb"^\((\d+\.\d+)\)")
+
+
+@pytest.fixture(scope="module")
+def stepped(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("time_line")
+    plain = d / "plain.log"
+    n = _write_can_log(plain)
+    out = []
+    for line in plain.read_bytes().splitlines(keepends=True):
+        m = _STAMP.match(line)
+        assert m is not None, line
+        t = float(m.group(1))
+        if t < T0_S + STEP_S:  # an hour ahead until the step
+            line = b"(%.6f)" % (t + HOUR_S) + line[m.end():]
+        out.append(line)
+    log = d / "stepped.log"
+    log.write_bytes(b"".join(out))
+    cal = d / "cal.jsonl"
+    cal.write_text(_calibration_line("lp_e_link_1", _crossing_ns(25.0), 0) + "\n")
+    assert n > 1500
+    return {"dir": d, "can": log, "cal": cal}
+
+
+def test_obu_replay_goes_on_on_the_new_time_line_and_calibrates_there(stepped: dict[str, Path]) -> None:
+    out = stepped["dir"] / "positions.jsonl"
+    proc = _obu("replay", "--profile", "cvis_sim_car", "--can", str(stepped["can"]), "--road-db",
+                str(default_db_path()), "--calibrations", str(stepped["cal"]), "--out", str(out), "--start-section",
+                "e_link")
+    assert proc.returncode == 0, proc.stderr
+    assert "1 accepted" in proc.stderr, proc.stderr
+    reports = [decode_position_report(line.encode()) for line in out.read_text().splitlines()]
+    old = [r for r in reports if r.t_ns >= round((T0_S + HOUR_S) * 1e9)]
+    new = [r for r in reports if r.t_ns < round((T0_S + 20.0) * 1e9)]
+    assert len(old) == 29 and len(new) == 89 and len(old) + len(new) == len(reports)  # 10 Hz on both lines
+    assert "time_line_restarted" in new[0].flags
+    tracked = [r for r in new if r.t_ns > _crossing_ns(25.0) + 2_100_000_000]
+    assert len(tracked) > 30
+    assert tracked[0].status is PositionStatus.TRACKING  # as on the log without the step (test_replay_cli)
+    for r in tracked:
+        assert r.status is not PositionStatus.ACQUIRING
+        assert (r.section_id, r.lane_id) == ("e_link", "e_link_1")
+        assert r.x_m == pytest.approx(true_x(r.t_ns), abs=0.3)
+
+
+def test_the_daemon_restarts_its_time_line_says_so_and_reports_on(stepped: dict[str, Path]) -> None:
+    settings = load_settings(None, {"vehicle_id": "car0", "can": {"log_file": str(stepped["can"]), "replay": "fast",
+                                                                  "exit_at_end": True, "replay_via": "bus"}})
+    index, profile = load_resources(settings)
+    conf = zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{free_tcp_port()}"]))
+    stop = threading.Event()
+    with zenoh.open(conf) as session:
+        daemon = ObuDaemon(settings, session, index, profile)
+        thread = threading.Thread(target=daemon.run, args=(stop,), daemon=True)
+        thread.start()
+        thread.join(30.0)
+        exited = not thread.is_alive()
+        beat = daemon.heartbeat()
+        stop.set()
+        thread.join(5.0)
+    assert exited, "the replay with exit_at_end did not end"
+    c = beat.counters
+    assert c["can_time_steps_back"] == 1 and c["time_line_restarts"] == 1, c
+    assert c["samples"] == 599, c  # every sample but the one held at the step
+    # the steering, yaw rate and vehicle speed frames between the held speed frame and the one confirming the new
+    # line are still the old line's: 2 + 2 + 1 (without the restart: every frame after the step, ~1,600)
+    assert c["can_out_of_order"] == 5, c
+    assert c["reports_published"] >= 118, c  # both lines' reports (without the restart: 30)
+    assert "can_time_stepped_back" in beat.flags
