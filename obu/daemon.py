@@ -50,7 +50,8 @@ On the network, for vehicle ``V``
   decoder's ``can_*``, the feed's ``feed_*``, the state file's ``state_*``); flags ``status_<status>``,
   ``no_router``, ``can_silent``, ``replay_done``, ``listening_all``, ``can_log_damaged`` (a replayed log's bad lines
   skipped: ``feed_bad_lines``, ``feed_read_errors``), ``can_time_outliers`` (frames far ahead of the time line),
-  ``can_time_stepped_back`` (the time line restarted);
+  ``can_time_stepped_back`` (the time line restarted), ``internal_errors`` (the tracker raised -- a defect of ours --
+  and was restarted afresh: ``internal_errors``, logged with the traceback; the daemon goes on);
 * calibration subscriptions ``cvis/v1/calibration/{section}/*`` for the sections of
   :func:`obu.subscriptions.sections_to_subscribe` around the matched section, re-declared (new ones first, so there
   is no gap) when the reported section changes. Before the first matched section: the start hint's section and
@@ -148,7 +149,7 @@ class ObuDaemon:
         self.counters: dict[str, int] = dict.fromkeys((
             "reports_published", "reports_from_clock", "reports_skipped", "publish_errors", "heartbeats_sent",
             "latest_queries", "bad_payloads", "key_mismatches", "queue_high_water", "queue_overflow",
-            "subscription_changes", "router_reconnects", "calibrations_dropped_time_line",
+            "subscription_changes", "router_reconnects", "calibrations_dropped_time_line", "internal_errors",
         ), 0)
         self._logged: dict[str, int] = {}
         self._inbox = Inbox(settings.queue_size, clock_ns, max_batch=_MAX_BATCH)
@@ -359,13 +360,16 @@ class ObuDaemon:
         cals.sort(key=lambda c: c.received_at_ns)
         ci = 0
         for sample in samples:
-            if sample.flags & FLAG_TIME_STEP:  # the clock was set back: a new time line
-                cals = cals[:ci] + self._restart_time_line(sample.t_ns, cals[ci:])
-            while ci < len(cals) and cals[ci].received_at_ns < sample.t_ns:
-                self.tracker.on_calibration(cals[ci].msg, cals[ci].received_at_ns)
-                ci += 1
-            self._report_until(sample.t_ns)
-            self.tracker.on_sample(sample)
+            try:
+                if sample.flags & FLAG_TIME_STEP:  # the clock was set back: a new time line
+                    cals = cals[:ci] + self._restart_time_line(sample.t_ns, cals[ci:])
+                while ci < len(cals) and cals[ci].received_at_ns < sample.t_ns:
+                    ci += 1
+                    self.tracker.on_calibration(cals[ci - 1].msg, cals[ci - 1].received_at_ns)
+                self._report_until(sample.t_ns)
+                self.tracker.on_sample(sample)
+            except Exception as exc:  # a defect of ours, never the daemon's end
+                self._internal_error(exc)
         if samples:
             self._last_sample_mono = self._mono()
             self._any_sample = True
@@ -377,8 +381,32 @@ class ObuDaemon:
                         and len(self._held) < _MAX_BATCH:
                     self._held.append(cal)
                 else:
-                    self.tracker.on_calibration(cal.msg, cal.received_at_ns)
+                    try:
+                        self.tracker.on_calibration(cal.msg, cal.received_at_ns)
+                    except Exception as exc:  # as above
+                        self._internal_error(exc)
         self._log_outcomes()
+
+    def _internal_error(self, exc: Exception) -> None:
+        """The tracker raised (a defect: inputs are checked before they get there). Its state may be half updated,
+        so it starts afresh (learned parameters kept if they can be read; acquiring until the next crossing), the
+        report grid too; counted ``internal_errors`` (heartbeat flag ``internal_errors``), the first few logged
+        with the traceback. The daemon goes on: one bad moment must not end a vehicle's positioning."""
+        self.counters["internal_errors"] += 1
+        n = self.counters["internal_errors"]
+        if n <= _LOG_FIRST:
+            log.error("internal error (%d): %s: %s -- the tracker restarts", n, type(exc).__name__, exc,
+                      exc_info=exc)
+        old = self.tracker
+        try:
+            params = old.learned() if old.method is Method.OURS else None
+        except Exception:  # the state that raised may not give them either
+            params = None
+        self.tracker = Tracker(self.index, self.profile, method=old.method, vehicle_id=self.vehicle_id,
+                               config=old.config, params=params)
+        for name, value in old.counters.items():  # the counters go on
+            self.tracker.counters[name] = value
+        self._next_report_ns = None
 
     def _restart_time_line(self, t_ns: int, cals: list[QueuedCalibration]) -> list[QueuedCalibration]:
         """The CAN time line stepped back to ``t_ns`` (:meth:`obu.tracker.Tracker.restart_time_line`): the tracker

@@ -57,6 +57,8 @@ def heartbeat_flags(counters: Mapping[str, int], *, status: str | None, link_up:
         flags.append("can_log_damaged")  # bad lines skipped, or a reader that could not go on
     if counters.get("can_time_outliers", 0):
         flags.append("can_time_outliers")  # frames stamped far ahead of the time line, dropped
+    if counters.get("internal_errors", 0):
+        flags.append("internal_errors")  # the tracker raised and was restarted (a defect: see the log)
     if counters.get("can_time_steps_back", 0):
         flags.append("can_time_stepped_back")  # the receive clock was set back: the time line restarted
     return tuple(flags[:MAX_FLAGS])

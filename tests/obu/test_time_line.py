@@ -14,6 +14,7 @@ import zenoh
 
 from cvis.net import ZenohSettings, zenoh_config
 from obu.daemon import ObuDaemon
+from obu.sample import MotionSample
 from obu.settings import load_resources, load_settings
 from protocol.codec import decode_position_report
 from protocol.position import PositionStatus
@@ -93,3 +94,39 @@ def test_the_daemon_restarts_its_time_line_says_so_and_reports_on(stepped: dict[
     assert c["can_out_of_order"] == 5, c
     assert c["reports_published"] >= 118, c  # both lines' reports (without the restart: 30)
     assert "can_time_stepped_back" in beat.flags
+
+
+def test_a_tracker_that_raises_is_restarted_and_the_daemon_goes_on(stepped: dict[str, Path],
+                                                                   caplog: pytest.LogCaptureFixture) -> None:
+    """Fault injection: the tracker raises on its 100th sample (a defect of ours, not the input's). The daemon
+    counts it, says so, starts a fresh tracker and goes on with every later sample (the plain half of the log)."""
+    settings = load_settings(None, {"vehicle_id": "car0", "can": {"log_file": str(stepped["can"]), "replay": "fast",
+                                                                  "exit_at_end": True, "replay_via": "bus"}})
+    index, profile = load_resources(settings)
+    conf = zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{free_tcp_port()}"]))
+    stop = threading.Event()
+    with zenoh.open(conf) as session:
+        daemon = ObuDaemon(settings, session, index, profile)
+        faulty = daemon.tracker
+        real_on_sample = faulty.on_sample
+
+        def on_sample(sample: MotionSample) -> None:
+            if faulty.counters["samples"] == 99:
+                faulty.counters["samples"] += 1
+                raise ZeroDivisionError("injected")
+            real_on_sample(sample)
+
+        faulty.on_sample = on_sample  # type: ignore[method-assign]
+        thread = threading.Thread(target=daemon.run, args=(stop,), daemon=True)
+        thread.start()
+        thread.join(30.0)
+        exited = not thread.is_alive()
+        beat = daemon.heartbeat()
+        stop.set()
+        thread.join(5.0)
+    assert exited, "the replay with exit_at_end did not end"
+    c = beat.counters
+    assert c["internal_errors"] == 1 and "internal_errors" in beat.flags, c
+    assert daemon.tracker is not faulty
+    assert c["samples"] == 599 and c["reports_published"] >= 118, c  # the counters went on, nothing else was lost
+    assert "internal error (1): ZeroDivisionError: injected -- the tracker restarts" in caplog.text
