@@ -73,7 +73,6 @@ import threading
 import time
 from collections.abc import Callable
 from contextlib import ExitStack
-from typing import Any
 
 import can
 import zenoh
@@ -82,9 +81,9 @@ from cvis.net import open_session_retrying
 from cvis.pubsub import reply
 from obu.can.decoder import FrameDecoder
 from obu.can.listener import SampleListener
-from obu.can.replay_bus import ReplayBus
-from obu.can.source import CanSettings, can_filters_for, open_bus
-from obu.can_feed import FeedError, FeedOpener, LogFeed, log_offset_ns, open_log_feed
+from obu.can.source import can_filters_for
+from obu.can_feed import FeedOpener, LogFeed, open_log_feed
+from obu.daemon_can import DaemonError, open_can
 from obu.daemon_inbox import BadInput, Inbox, InboxItem, QueuedCalibration
 from obu.daemon_status import gather_counters, heartbeat_flags
 from obu.daemon_subscriptions import CalibrationSubscriptions
@@ -110,10 +109,6 @@ _LOG_FIRST = 20
 _MAX_BATCH = 10_000
 _MAX_POLL = 10_000
 _MAX_CAL_WAIT_NS = 2_000_000_000
-
-
-class DaemonError(RuntimeError):
-    """The daemon cannot start: the message names the setting and the problem."""
 
 
 class ObuDaemon:
@@ -211,45 +206,12 @@ class ObuDaemon:
                  self.tracker.method.value, ", ".join(self._subs.selectors))
 
     def _open_can(self) -> None:
-        cfg = self.settings.can
-        channel = self.settings.can_channel
-        filters = can_filters_for(self._decoder)
-        if cfg.log_file is not None and cfg.replay_via == "bus":
-            self._open_replay_bus(filters)
-            return
-        if cfg.log_file is not None:
-            bus_settings = CanSettings(interface="virtual", channel=channel)
-        else:
-            bus_settings = CanSettings(interface=cfg.interface, channel=channel, bitrate=cfg.bitrate)
-        try:
-            self._bus = open_bus(bus_settings, can_filters=filters)
-        except (can.CanError, OSError, ValueError) as exc:
-            raise DaemonError(f"can: cannot open {bus_settings.interface} channel {channel}: {exc}") from None
+        self._bus, self.feed = open_can(self.settings, can_filters_for(self._decoder), self._clock_ns,
+                                        self._feed_opener)
         if not self._poll_can:
             self._notifier = can.Notifier(self._bus, [self._listener], timeout=0.1)
-        if cfg.log_file is not None:
-            try:
-                self.feed = self._feed_opener(cfg.log_file, channel or f"obu_{self.vehicle_id}", epoch_ns=cfg.epoch_ns,
-                                          lead_s=cfg.lead_s, file_t0_ns=cfg.file_t0_ns,
-                                          realtime=cfg.replay == "realtime", clock_ns=self._clock_ns)
-            except FeedError as exc:
-                raise DaemonError(f"can.log_file: {exc}") from None
+        if self.feed is not None:
             self.feed.start()
-
-    def _open_replay_bus(self, filters: list[dict[str, Any]]) -> None:
-        """``replay_via = "bus"``: the bus is the log (:class:`obu.can.replay_bus.ReplayBus`), also the feed."""
-        cfg = self.settings.can
-        assert cfg.log_file is not None
-        try:
-            offset_ns = log_offset_ns(cfg.log_file, cfg.epoch_ns, cfg.lead_s, cfg.file_t0_ns, self._clock_ns)
-            bus = ReplayBus(cfg.log_file, can_filters=filters, offset_ns=offset_ns, realtime=cfg.replay == "realtime",
-                            clock_ns=self._clock_ns, late_after_ns=round(cfg.late_after_s * 1e9))
-        except FeedError as exc:
-            raise DaemonError(f"can.log_file: {exc}") from None
-        self._bus = self.feed = bus
-        if not self._poll_can:
-            self._notifier = can.Notifier(bus, [self._listener], timeout=0.1)
-        bus.start()
 
     def close(self) -> None:
         """Stop the CAN side, write the state file, undeclare everything (idempotent)."""
