@@ -98,6 +98,9 @@ def replay(
         f" {c['duplicates']} duplicates; {summary.reports_written} reports -> {out}",
         err=True,
     )
+    if c.get("calibrations_reoffered"):
+        typer.echo(f"  the CAN clock was set back: {c['calibrations_reoffered']} calibrations delivered early on the"
+                   " old time line were offered again on the new one (each has an outcome on both)", err=True)
     reasons = sorted((k, v) for k, v in c.items() if "." in k)
     if reasons:
         typer.echo("  decisions: " + ", ".join(f"{k} {v}" for k, v in reasons), err=True)

@@ -32,8 +32,9 @@ that grid time is made (after every input before it) and published, so report ti
 sample came for ``can_silence_s`` (monotonic clock), reports go on from the clock, at the grid time now (the tracker
 flags ``can_timeout`` and degrades then loses the status). A CAN time line that steps back (the receive clock set
 back by more than the profile's jump limit, :mod:`obu.can.decoder`) restarts the tracker's time line from its pose
-(:meth:`obu.tracker.Tracker.restart_time_line`) and the report grid; calibrations received on the old line are
-dropped (``calibrations_dropped_time_line``).
+(:meth:`obu.tracker.Tracker.restart_time_line`) and the report grid; the calibrations of a batch are split
+between the lines by their arrival time (half the jump limit after the new line's first sample), those of the
+old line that its samples did not take are dropped (``calibrations_dropped_time_line``).
 
 On the network, for vehicle ``V``
 ---------------------------------
@@ -320,11 +321,40 @@ class ObuDaemon:
             else:
                 self._bad(item)
         cals.sort(key=lambda c: c.received_at_ns)
+        start = 0
+        for j in [j for j, s in enumerate(samples) if s.flags & FLAG_TIME_STEP]:  # the clock was set back
+            # the step is at least the decoder's jump limit: calibrations received more than half of it after the
+            # new line's first sample are the old line's, fed with its samples (those left over are dropped)
+            split_ns = samples[j].t_ns + self._decoder.jump_limit_ns // 2
+            left = self._feed(samples[start:j], [c for c in cals if c.received_at_ns > split_ns])
+            cals = [c for c in cals if c.received_at_ns <= split_ns]
+            self.counters["calibrations_dropped_time_line"] += len(left)
+            self._restart_time_line(samples[j].t_ns)
+            start = j
+        left = self._feed(samples[start:], cals)
+        if samples:
+            self._last_sample_mono = self._mono()
+            self._any_sample = True
+        if left:  # arrived after the last sample: wait for the samples of their time, within bounds
+            hold_after = self._clock_ns() - _MAX_CAL_WAIT_NS
+            silent = self._mono() - self._last_sample_mono >= self._silence_s
+            for cal in left:
+                if self._any_sample and not silent and cal.received_at_ns > hold_after \
+                        and len(self._held) < _MAX_BATCH:
+                    self._held.append(cal)
+                else:
+                    try:
+                        self.tracker.on_calibration(cal.msg, cal.received_at_ns)
+                    except Exception as exc:  # a defect of ours, never the daemon's end
+                        self._internal_error(exc)
+        self._log_outcomes()
+
+    def _feed(self, samples: list[MotionSample], cals: list[QueuedCalibration]) -> list[QueuedCalibration]:
+        """Feed ``samples`` (one time line) to the tracker, each after the calibrations received before it (``cals``
+        in arrival order), and the reports due; returns the calibrations received after the last sample."""
         ci = 0
         for sample in samples:
             try:
-                if sample.flags & FLAG_TIME_STEP:  # the clock was set back: a new time line
-                    cals = cals[:ci] + self._restart_time_line(sample.t_ns, cals[ci:])
                 while ci < len(cals) and cals[ci].received_at_ns < sample.t_ns:
                     ci += 1
                     self.tracker.on_calibration(cals[ci - 1].msg, cals[ci - 1].received_at_ns)
@@ -332,22 +362,7 @@ class ObuDaemon:
                 self.tracker.on_sample(sample)
             except Exception as exc:  # a defect of ours, never the daemon's end
                 self._internal_error(exc)
-        if samples:
-            self._last_sample_mono = self._mono()
-            self._any_sample = True
-        if ci < len(cals):  # arrived after the last sample: wait for the samples of their time, within bounds
-            hold_after = self._clock_ns() - _MAX_CAL_WAIT_NS
-            silent = self._mono() - self._last_sample_mono >= self._silence_s
-            for cal in cals[ci:]:
-                if self._any_sample and not silent and cal.received_at_ns > hold_after \
-                        and len(self._held) < _MAX_BATCH:
-                    self._held.append(cal)
-                else:
-                    try:
-                        self.tracker.on_calibration(cal.msg, cal.received_at_ns)
-                    except Exception as exc:  # as above
-                        self._internal_error(exc)
-        self._log_outcomes()
+        return cals[ci:]
 
     def _internal_error(self, exc: Exception) -> None:
         """The tracker raised (a defect: inputs are checked before they get there). Its state may be half updated,
@@ -370,18 +385,14 @@ class ObuDaemon:
             self.tracker.counters[name] = value
         self._next_report_ns = None
 
-    def _restart_time_line(self, t_ns: int, cals: list[QueuedCalibration]) -> list[QueuedCalibration]:
+    def _restart_time_line(self, t_ns: int) -> None:
         """The CAN time line stepped back to ``t_ns`` (:meth:`obu.tracker.Tracker.restart_time_line`): the tracker
-        and the report grid restart; of ``cals`` (not yet fed) those received more than 2 s after ``t_ns`` are on
-        the old line and dropped (``calibrations_dropped_time_line``); the others are returned."""
+        and the report grid restart (the old line's calibrations were split off by :meth:`_process`)."""
         self._log_outcomes()
         self.tracker.restart_time_line(t_ns)
         self._next_report_ns = None
-        keep = [c for c in cals if c.received_at_ns <= t_ns + _MAX_CAL_WAIT_NS]
-        self.counters["calibrations_dropped_time_line"] += len(cals) - len(keep)
         log.warning("CAN time stepped back (the receive clock was set back): time line restarted at %d, pose "
                     "kept, acquiring until the next crossing", t_ns)
-        return keep
 
     def _bad(self, item: BadInput) -> None:
         name = "key_mismatches" if item.code == "key_mismatch" else "bad_payloads"

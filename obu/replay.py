@@ -109,7 +109,9 @@ def run_replay(
     which follow the reports yielded so far); a message it does not hear is dropped. A sample flagged
     FLAG_TIME_STEP (the log's clock was set back) restarts the tracker's time line and the report grid
     (:meth:`obu.tracker.Tracker.restart_time_line`), and the messages due after its time are delivered (again) on
-    the new line: a clock set back was wrong before, so those delivered early on the old line are the new line's."""
+    the new line: a clock set back was wrong before, so those delivered early on the old line are the new line's.
+    Each of those then has two outcomes, one per line: counted ``calibrations_reoffered`` in the tracker's
+    counters (the replay's summary says so)."""
     if not rate_hz > 0.0:
         raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
     period_ns = max(round(1e9 / rate_hz), 1)
@@ -135,7 +137,9 @@ def run_replay(
         if sample.flags & FLAG_TIME_STEP:
             tracker.restart_time_line(t)
             next_report, last_t = None, None
-            qi = min(qi, bisect.bisect_left(due_ns, t))
+            back = min(qi, bisect.bisect_left(due_ns, t))
+            tracker.counters["calibrations_reoffered"] = tracker.counters.get("calibrations_reoffered", 0) + qi - back
+            qi = back
         if next_report is None:
             next_report = -(-t // period_ns) * period_ns
         while next_report < t:

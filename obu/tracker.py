@@ -241,10 +241,11 @@ class Tracker:
         if self._aider is not None:
             self.counters.update(aid_counters)
         self.counters["time_line_restarts"] += 1
+        flags = self._report_flags  # not reported yet (the flush's rejections among them)
         self._build_core(params)
         if self._aider is not None:
             self._aider.counters.update(aid_counters)
-        self._report_flags.add("time_line_restarted")
+        self._report_flags = flags | {"time_line_restarted"}
         if st is None:
             return
         c, s = math.cos(st.heading_rad), math.sin(st.heading_rad)

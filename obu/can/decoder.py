@@ -22,7 +22,10 @@ counted at the first failure:
    last times and held values: the first samples may be flagged stale) and the first sample on it carries
    FLAG_TIME_STEP, for the tracker to restart its time line (:meth:`obu.tracker.Tracker.restart_time_line`).
    Without this, a clock set back by an hour would make every frame of that hour ``out_of_order``. A smaller
-   step back (up to the jump limit) drops the frames until the clock has passed its old time.
+   step back (up to the jump limit) drops the frames until the clock has passed its old time. Before the first
+   speed sample there is no time line to confirm: another message's frame far behind its last time is taken when
+   that last time is itself far ahead of the samples (or no sample was made yet), and a held value far newer than
+   a sample is flagged stale.
 
 A frame that passes is counted ``decoded``; a rolling-counter jump is counted in ``counter_errors`` (the frame is
 kept). Each value is then checked on its own: a non-zero fault signal (``fault_flagged``, checked first), or
@@ -167,6 +170,12 @@ class FrameDecoder:
             plan = self._make_plan(name)
             self._plans[plan.frame_id] = plan
             self._handlers[plan.frame_id] = self._compile(plan, fast)
+
+    @property
+    def jump_limit_ns(self) -> int:
+        """How far a frame may be from the last sample's time before it is held as a jump or a step back (ns: the
+        profile's ``limits.jump_limit_s``, at least its gap limit)."""
+        return self._jump_ns
 
     @property
     def frame_ids(self) -> frozenset[int]:
@@ -341,6 +350,8 @@ def _handler_source(
         emit("back_t = t_ns", 4)
         emit("return None", 4)
         emit("counters['time_steps_back'] += 1", 3)
+        emit("if jump_t is not None:", 3)  # a frame held as a jump ahead on the old line: an outlier after all
+        emit("counters['time_outliers'] += 1", 4)
         emit("back_t = jump_t = last_sample_t = sample_clock[0] = None", 3)
         emit("stepped = True", 3)
         emit("time_line[0] += 1", 3)
@@ -355,8 +366,15 @@ def _handler_source(
             emit("line = time_line[0]", 3)
             emit(f"{state} = None", 3)
         emit(f"if {state} is not None and t_ns < {state}:")
-        emit("counters['out_of_order'] += 1", 3)
-        emit("return None", 3)
+        if jump_ns is not None:  # far behind a last time that is itself far ahead of the samples (or before any
+            # sample): that last time was the stray one (a clock set back before the first sample), not this frame
+            emit("clock_t = sample_clock[0]", 3)
+            emit(f"if {state} - t_ns <= {jump_ns} or (clock_t is not None and {state} - clock_t <= {jump_ns}):", 3)
+            emit("counters['out_of_order'] += 1", 4)
+            emit("return None", 4)
+        else:
+            emit("counters['out_of_order'] += 1", 3)
+            emit("return None", 3)
     if jump_ns is not None and plan.trigger:  # a jump ahead: believed once the next speed frame confirms it
         emit("if jump_t is not None:")
         emit("if t_ns >= jump_t:", 3)
@@ -452,10 +470,14 @@ def _handler_source(
                 emit(f"flags |= {h.stale_flag}", 3)
                 emit("else:")
                 emit(f"{name} = h[0]", 3)
-                emit(f"if t_ns - h[1] > {freshness_ns}:", 3)
+                # too old, or far newer than the sample (a frame of a time line the speed frames are not on)
+                stale = f"t_ns - h[1] > {freshness_ns}" + (f" or h[1] - t_ns > {jump_ns}" if jump_ns is not None
+                                                          else "")
+                emit(f"if {stale}:", 3)
                 emit(f"flags |= {h.stale_flag}", 4)
             else:
-                emit(f"{name} = h[0] if h is not None and t_ns - h[1] <= {freshness_ns} else None")
+                low = f"{-jump_ns} <= " if jump_ns is not None else ""
+                emit(f"{name} = h[0] if h is not None and {low}t_ns - h[1] <= {freshness_ns} else None")
         emit(f"if last_sample_t is not None and t_ns - last_sample_t > {gap_ns}:")
         emit(f"flags |= {FLAG_GAP}", 3)
         emit("counters['gaps'] += 1", 3)

@@ -307,6 +307,32 @@ def test_a_lone_frame_stamped_an_hour_back_is_dropped_and_the_time_line_goes_on(
     assert dec.counters["out_of_order"] == 0
 
 
+def test_a_clock_set_back_before_the_first_speed_frame_leaves_no_stray_value_behind() -> None:
+    dec = FrameDecoder(SIM)  # one steering frame at boot on a clock an hour ahead, then the clock is set back
+    dec.feed(*frame("STEERING", STEER_ANGLE=10.0), t_ns=HOUR_NS)
+    first = dec.feed(*wheels(20.0), t_ns=0)
+    assert first is not None and first.flags & FLAG_STALE_STEERING  # the hour-ahead value is not fresh
+    for k in range(1, 50):
+        dec.feed(*frame("STEERING", STEER_ANGLE=-5.0), t_ns=k * 20 * MS - 5 * MS)
+        s = dec.feed(*wheels(20.0), t_ns=k * 20 * MS)
+        assert s is not None and not s.flags & FLAG_STALE_STEERING, k
+        assert s.steering_wheel_angle_rad == pytest.approx(math.radians(-5.0), abs=1e-3)
+    assert dec.counters["out_of_order"] == 0
+
+
+def test_a_jump_ahead_held_when_the_clock_is_set_back_counts_as_an_outlier() -> None:
+    dec = FrameDecoder(SIM)
+    assert dec.feed(*wheels(20.0), t_ns=HOUR_NS) is not None
+    assert dec.feed(*wheels(20.0), t_ns=2 * HOUR_NS) is None  # held: a jump ahead?
+    assert dec.feed(*wheels(20.0), t_ns=0) is None  # no: the clock was set back (held in its turn)
+    s = dec.feed(*wheels(20.0), t_ns=20 * MS)
+    assert s is not None and s.flags & FLAG_TIME_STEP
+    c = dec.counters
+    assert c["time_steps_back"] == 1 and c["time_outliers"] == 1 and c["time_jumps"] == 0
+    # every frame accounted for: the samples, the outlier, and the frame the next one confirmed (held, not emitted)
+    assert c["frames_seen"] == c["samples"] + c["time_outliers"] + 1
+
+
 def test_a_small_step_back_drops_frames_until_the_clock_passes_its_old_time() -> None:
     dec = FrameDecoder(SIM)  # 1 s back: within the 2 s jump limit, no new time line
     assert dec.feed(*wheels(20.0), t_ns=2_000 * MS) is not None

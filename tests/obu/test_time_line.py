@@ -55,7 +55,8 @@ def test_obu_replay_goes_on_on_the_new_time_line_and_calibrates_there(stepped: d
                 str(default_db_path()), "--calibrations", str(stepped["cal"]), "--out", str(out), "--start-section",
                 "e_link")
     assert proc.returncode == 0, proc.stderr
-    assert "1 accepted" in proc.stderr, proc.stderr
+    assert "1 accepted, 1 rejected" in proc.stderr, proc.stderr  # on the old line (no state) and the new
+    assert "1 calibrations delivered early on the old time line were offered again" in proc.stderr, proc.stderr
     reports = [decode_position_report(line.encode()) for line in out.read_text().splitlines()]
     old = [r for r in reports if r.t_ns >= round((T0_S + HOUR_S) * 1e9)]
     new = [r for r in reports if r.t_ns < round((T0_S + 20.0) * 1e9)]
@@ -130,3 +131,60 @@ def test_a_tracker_that_raises_is_restarted_and_the_daemon_goes_on(stepped: dict
     assert daemon.tracker is not faulty
     assert c["samples"] == 599 and c["reports_published"] >= 118, c  # the counters went on, nothing else was lost
     assert "internal error (1): ZeroDivisionError: injected -- the tracker restarts" in caplog.text
+
+
+@pytest.mark.parametrize("batch", [1, 10])
+def test_a_calibration_of_the_new_line_in_the_batch_of_the_step_waits_for_the_new_line(batch: int) -> None:
+    """The daemon's batching (its inbox drained into ``_process``, here fed directly, no bus): a batch holding old-
+    line samples, the step and a calibration received on the new line gives the calibration to the new line (fed
+    to the old one it was rejected as older than its fix and the car stayed acquiring)."""
+    from obu.association import AssociationConfig
+    from obu.daemon_inbox import QueuedCalibration
+    from obu.sample import FLAG_TIME_STEP
+    from obu.tracker import Tracker, TrackerConfig
+    from tests.obu.test_tracker import (
+        FIXES,
+        INDEX,
+        LEARNED,
+        OWN,
+        PRECISE,
+        PROFILE,
+        SAMPLE_NS,
+        SPEED,
+        T0,
+        X0,
+        calibration,
+        cross_ns,
+        sample,
+    )
+
+    hour = HOUR_S * 10**9
+    second = calibration("lp_e_drop_1", cross_ns(341.6) - hour, seq=1)  # the RSUs' clock: the new line's
+    settings = load_settings(None, {"vehicle_id": "veh1", "can": {"interface": "virtual", "channel": "tl_batch"}})
+    index, profile = load_resources(settings)
+    conf = zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{free_tcp_port()}"]))
+    with zenoh.open(conf) as session:
+        d = ObuDaemon(settings, session, index, profile, clock_ns=lambda: 0)
+        hint = AssociationConfig(start_section_id="e_link", start_lane_id="e_link_1", acquire_window_s=0.5)
+        d.tracker = Tracker(INDEX, PROFILE, vehicle_id="veh1", params=LEARNED,
+                            config=TrackerConfig(fixes=FIXES, reckoner=PRECISE, association=hint))
+        step_true = second.sent_at_ns + hour - 60_000_000  # 60 ms before the calibration arrives
+        due = [(OWN[0].sent_at_ns, QueuedCalibration(OWN[0], OWN[0].sent_at_ns)),
+               (second.sent_at_ns + hour, QueuedCalibration(second, second.sent_at_ns))]
+        items: list[MotionSample | QueuedCalibration] = []
+        for k in range(round((420 - X0) / SPEED * 1e9 / SAMPLE_NS) + 1):
+            tt = T0 + k * SAMPLE_NS
+            while due and due[0][0] <= tt:
+                items.append(due.pop(0)[1])
+            s = sample(tt - hour if tt >= step_true else tt)
+            if tt >= step_true and not any(isinstance(i, MotionSample) and i.flags for i in items):
+                s = MotionSample(**{**{f: getattr(s, f) for f in s.__slots__}, "flags": FLAG_TIME_STEP})
+            items.append(s)
+        ci = next(i for i, it in enumerate(items) if isinstance(it, QueuedCalibration) and it.msg is second)
+        si = next(i for i, it in enumerate(items) if isinstance(it, MotionSample) and it.flags & FLAG_TIME_STEP)
+        lo = si - 3 if batch > 1 else ci  # one batch: 3 old-line samples, the step sample, ..., the calibration
+        for chunk in ([[it] for it in items[:lo]] + [items[lo:ci + 2]] + [[it] for it in items[ci + 2:]]):
+            d._process(chunk)  # (its outcomes are logged and drained; the counters keep them)
+    c = d.tracker.counters
+    assert c["calibrations_accepted"] == 2 and c["fixes_applied"] == 2 and c["calibrations_rejected"] == 0, c
+    assert d.tracker.calibrated and d.counters["calibrations_dropped_time_line"] == 0

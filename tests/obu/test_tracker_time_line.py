@@ -100,3 +100,27 @@ def test_the_paper_method_restarts_cold() -> None:
     last_t, last = got[-1]
     assert (last.section_id, last.lane_id) == ("e_drop", "e_drop_1")
     assert last.x_m == pytest.approx(true_x(last_t), abs=1.0)
+
+
+def test_the_flags_of_what_the_restart_decided_reach_the_next_report() -> None:
+    hint = AssociationConfig(start_section_id="e_link", start_lane_id="e_link_1", acquire_window_s=0.5)
+    tr = Tracker(INDEX, PROFILE, vehicle_id="veh1", config=TrackerConfig(fixes=FIXES, reckoner=PRECISE,
+                                                                          association=hint), params=LEARNED)
+    t = T0
+    for k in range(round((60.0 - X0) / SPEED * 1e9 / SAMPLE_NS)):
+        t = T0 + k * SAMPLE_NS
+        if t >= OWN[0].sent_at_ns and not tr.counters["calibrations_received"]:
+            tr.on_calibration(OWN[0], t)
+        tr.on_sample(sample(t))
+        if k % 5 == 0:
+            tr.report(t)
+    # a crossing the samples have not reached yet: still waiting when the clock is set back
+    tr.on_calibration(calibration("lp_e_drop_1", t + 10_000_000, seq=9), t + 20_000_000)
+    assert tr.pending == 1
+    tr.restart_time_line(t - HOUR_NS)
+    tr.on_sample(sample(t - HOUR_NS + SAMPLE_NS))
+    rep = tr.report(t - HOUR_NS + SAMPLE_NS)
+    outcomes = tr.drain_outcomes()
+    assert [(o.loop_id, o.decision, o.reason) for o in outcomes][-1] == ("lp_e_drop_1", Decision.REJECTED,
+                                                                         "undecided_at_end")
+    assert {"time_line_restarted", "calibration_rejected"} <= set(rep.flags)
