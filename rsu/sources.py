@@ -428,8 +428,10 @@ class TraciSource(DetectorSource):
                 key = (det, veh_id, entry_s)
                 state = self._seen.get(key)
                 if state is None or (state == "on" and exit_s >= entry_s):
-                    out.append(self._event(det, length_m, entry_s, exit_s, now_ns))
-                    self._seen[key] = "off" if exit_s >= entry_s else "on"
+                    event = self._event(det, length_m, entry_s, exit_s, now_ns)
+                    out.append(event)
+                    # a vehicle that cannot be an actuation is one problem (not again with its off update)
+                    self._seen[key] = "off" if exit_s >= entry_s or event.problem is not None else "on"
         if len(self._seen) > 100_000:
             self._seen = {k: v for k, v in self._seen.items() if v == "on"}  # bounded memory
         return out

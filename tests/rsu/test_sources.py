@@ -367,7 +367,7 @@ def test_traci_vehicles_whose_times_map_beyond_int64_are_problem_events(sumo_wor
     for on_ns, t_s in zip(ons, truth[:2], strict=True):
         assert abs((on_ns - epoch) / 1e9 - t_s) < 0.006
     problems = [e.problem for e in events if e.problem is not None]
-    assert len(problems) >= 3  # the three later vehicles (and their off updates)
+    assert len(problems) == 3  # the three later vehicles, each once (not again when its exit becomes known)
     assert {(p.where, p.code) for p in problems} == {("traci:loopA", "bad_time")}
     assert "LoopActuation.on_time_ns: " in problems[0].message
     assert "is not a UTC ns time (0 to 9223372036854775807)" in problems[0].message
