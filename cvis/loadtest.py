@@ -186,7 +186,12 @@ class PreparedWorld:
     run_dir: Path
     road_db: Path
     description: str = ""
+    """One line on the world (printed after it is written)."""
     options: Mapping[str, Any] = field(default_factory=dict)
+    vehicles: int | None = None
+    """How many vehicles the world simulated (None: the config's ``vehicles``, as the simulated world does)."""
+    equipped: int | None = None
+    """How many of them have an OBU, i.e. should get a start hint (None: all ``vehicles``)."""
 
 
 WorldWriter = Callable[[LoadTestConfig, Path], PreparedWorld]
@@ -296,16 +301,27 @@ def run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] | 
     run_dir = cfg.work_dir / "run"
     t_sim = time.monotonic()
     prepared = world(cfg, run_dir)
-    say(f"simulated {cfg.vehicles} vehicles for {cfg.duration_s:g} s in {time.monotonic() - t_sim:.1f} s: {run_dir}")
+    n_vehicles = prepared.vehicles if prepared.vehicles is not None else cfg.vehicles
+    n_equipped = prepared.equipped if prepared.equipped is not None else n_vehicles
+    say(f"simulated {n_vehicles} vehicles for {cfg.duration_s:g} s in {time.monotonic() - t_sim:.1f} s: "
+        f"{prepared.run_dir}")
+    if prepared.description:
+        say(f"world: {prepared.description}")
     from cvis.sim_run import start_hints
     from road_db.formats.json import load_road_db
     from road_db.index import RoadIndex
 
     index = RoadIndex.build(load_road_db(prepared.road_db))
     hinted = tuple(v for v in start_hints(prepared.run_dir, index))
-    if len(hinted) < cfg.vehicles:
-        say(f"{cfg.vehicles - len(hinted)} vehicles cross no loop within the run: left out")
+    if len(hinted) < n_equipped:
+        say(f"{n_equipped - len(hinted)} vehicles cross no loop within the run: left out")
     if not hinted:
+        if n_vehicles == 0:
+            raise ValueError(f"no vehicle departed before the end of the run ({cfg.duration_s:g} s of simulated "
+                             "time): nothing to load-test (a longer duration, or earlier departures)")
+        if n_equipped == 0:
+            raise ValueError(f"none of the {n_vehicles} vehicles can have an OBU (all are traffic): nothing to "
+                             "load-test")
         raise ValueError("no vehicle crosses a loop within the run: nothing to load-test")
     per_worker = cfg.obus_per_worker or default_obus_per_worker(len(hinted))
     n_workers = -(-len(hinted) // per_worker)

@@ -30,19 +30,27 @@ def sumo_world(sumocfg: Path | str) -> WorldWriter:
         from sim.ecu import REALISTIC
         from sim.sumo_cosim import build_example, write_sumo_run
 
-        config = Path(sumocfg)
+        config = Path(sumocfg).resolve()  # the user's working directory, whatever directory SUMO runs in
         if str(sumocfg) == EXAMPLE:
-            config = build_example(cfg.work_dir / "sumo_example")
+            config = build_example(cfg.work_dir.resolve() / "sumo_example")
         sensors = REALISTIC if cfg.can_rate_hz == 50.0 else REALISTIC.model_copy(
             update={"name": f"realistic_{cfg.can_rate_hz:g}hz", "rate_hz": cfg.can_rate_hz})
         run = write_sumo_run(config, run_dir, duration_s=cfg.duration_s, seed=cfg.seed, max_vehicles=cfg.vehicles,
                              sensors=sensors)
         sumo = run.summary.get("sumo", {})
+        reasons: dict[str, int] = dict(sumo.get("traffic_reasons", {}))
+        n_vehicles = int(sumo.get("vehicles", len(run.vehicle_ids) + len(run.traffic)))
+        why = "; ".join(f"{n} {reason}" for reason, n in sorted(reasons.items(), key=lambda kv: -kv[1]))
+        text = (f"SUMO {config.name}: {n_vehicles} vehicles departed within {cfg.duration_s:g} s, "
+                f"{len(run.vehicle_ids)} with an OBU, {len(run.traffic)} traffic" + (f" ({why})" if why else ""))
+        teleported = int(sumo.get("teleported", 0))
+        if teleported:
+            text += f"; {teleported} teleported (their traces end there)"
         return PreparedWorld(
-            run.run_dir, run.road_db,
-            f"SUMO {config.name}: {len(run.vehicle_ids)} vehicles with an OBU, {len(run.traffic)} traffic",
+            run.run_dir, run.road_db, text,
             {"sumo_config": str(config), "road_db_name": load_road_db(run.road_db).name,
-             "groups": {"sumo_traffic": dict(sumo.get("traffic_reasons", {}))},
-             "road_db_problems": list(run.problems)})
+             "groups": {"sumo_traffic": reasons}, "sumo_vehicles": n_vehicles,
+             "road_db_problems": list(run.problems)},
+            vehicles=n_vehicles, equipped=len(run.vehicle_ids))
 
     return write

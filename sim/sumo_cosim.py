@@ -103,7 +103,9 @@ def write_sumo_run(sumocfg: str | Path, out_dir: str | Path, *, duration_s: floa
                    max_vehicles: int | None = None, sensors: str | SensorConfig = REALISTIC, step_s: float = 0.1,
                    smooth_m: float = 2.0, lane_change_s: float | None = 3.0, detectors: DetectorConfig | None = None,
                    t0_ns: int = DEFAULT_T0_NS, timeout_s: float = 600.0) -> SumoRun:
-    """Run SUMO on ``sumocfg`` and write a sim run directory at ``out_dir`` (module docstring).
+    """Run SUMO on ``sumocfg`` and write a sim run directory at ``out_dir`` (module docstring). Relative paths are
+    relative to the current working directory (SUMO itself runs in the config's directory: every path handed to it
+    is absolute); ``SumoRun.run_dir`` is absolute.
 
     ``duration_s``: SUMO seconds from the config's ``begin`` (None: the config's ``end``); ``rate_hz``: the grid of
     the motion and the truth (the CAN messages keep the profile's rates unless ``sensors.rate_hz`` overrides them);
@@ -130,7 +132,7 @@ def write_sumo_run(sumocfg: str | Path, out_dir: str | Path, *, duration_s: floa
         vehicle_profile = find_profile(profile)
     except (OSError, ValueError) as exc:
         raise SumoCosimError(f"profile {profile!r}: {exc}") from None
-    root = Path(out_dir)
+    root = Path(out_dir).resolve()  # against the caller's working directory: SUMO runs in the config's directory
     work = root / "sumo"
     work.mkdir(parents=True, exist_ok=True)
     for sub, pattern in (("can", "*.log"), ("truth", "*.npz")):  # a previous run's vehicles

@@ -190,7 +190,9 @@ def collect_detectors(config: SumoConfig, out_path: Path) -> tuple[Path | None, 
 
 def write_instant_loops(detectors: list[ET.Element], path: Path, output_path: Path) -> list[str]:
     """An additional file with one ``instantInductionLoop`` per detector (``cvis_<id>``, same lane, pos and
-    friendlyPos) writing to ``output_path``; returns the new IDs."""
+    friendlyPos) writing to ``output_path`` (written absolute: SUMO would take a relative one relative to the
+    additional file); returns the new IDs."""
+    output_path = output_path.resolve()
     root = ET.Element("additional")
     ids = []
     for det in detectors:
@@ -218,8 +220,10 @@ class SumoOutputs:
 
 def run_sumo(config: SumoConfig, work_dir: Path, instant_add: Path, instant_out: Path, *, step_s: float,
              seed: int, end_s: float | None, lane_change_s: float | None, timeout_s: float) -> SumoOutputs:
-    """Run SUMO headless on ``config`` (module docstring); outputs under ``work_dir``."""
+    """Run SUMO headless on ``config`` (module docstring); outputs under ``work_dir``. SUMO runs in the config's
+    directory, so relative paths given here are first resolved against the current working directory."""
     sumo = sumo_binary("sumo")
+    work_dir, instant_add, instant_out = work_dir.resolve(), instant_add.resolve(), instant_out.resolve()
     work_dir.mkdir(parents=True, exist_ok=True)
     fcd = work_dir / "fcd.xml"
     log = work_dir / "sumo.log"

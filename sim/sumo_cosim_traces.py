@@ -6,9 +6,20 @@ are the **front bumper centre** in the network frame (m; the road database impor
 frame), ``angle`` the heading in navigational degrees (0 = north, clockwise), ``speed`` m/s, ``pos`` m along
 ``lane`` (SUMO lane ID; internal junction lanes start with ``:``). Times are SUMO seconds.
 
-A vehicle that leaves the network and comes back (a teleport: SUMO removes a stuck vehicle and reinserts it
-further on) has a gap in its trace; only the part before the first gap is kept (:attr:`Trace.truncated`), since
-no car can drive a teleport.
+A **teleport** (SUMO removes a stuck vehicle and reinserts it further on its route) shows in the trace either as a
+gap in time (the vehicle is out of the network for some steps: a time step > 1.5 FCD steps) or, when SUMO ends the
+teleport in the step it began, as a position jump with no gap. A jump is a step whose straight-line distance
+``d`` between consecutive front-bumper positions exceeds what the vehicle can have driven in it (:func:`max_step_m`):
+
+    d > JUMP_SPEED_FACTOR * max(v[k], v[k+1]) * dt + JUMP_SLACK_M
+
+SUMO moves a vehicle by at most ``max(v[k], v[k+1]) * dt`` along its lanes in a step (Euler: ``v[k+1] * dt``,
+ballistic: the mean of the two); the factor 2 covers lane shapes longer than their ``length`` (positions are
+scaled onto the shape) and the slack of 5 m an instantaneous lane change (one lane width sideways, if the config
+asks SUMO for instant lane changes). A teleport puts the vehicle on a later edge, far beyond that. Only the part
+before the first gap or jump is kept (:attr:`Trace.truncated`), since no car can drive a teleport. In a network
+built without internal links (``netconvert --no-internal-links``) SUMO reports no position inside a junction, so
+a junction crossing wider than the bound is such a jump too and cuts the trace there (no car can drive that either).
 
 instantInductionLoop output (``<instantE1>``, ``<instantOut id time state vehID .../>``): ``enter`` when the front
 bumper passes the detector, ``leave`` when the rear bumper does (:class:`LoopEvent`).
@@ -25,9 +36,15 @@ import numpy.typing as npt
 
 from sim.sumo_cosim_sumo import SumoCosimError
 
-__all__ = ["FcdRead", "LoopEvent", "Trace", "read_fcd", "read_instant"]
+__all__ = ["JUMP_SLACK_M", "JUMP_SPEED_FACTOR", "FcdRead", "LoopEvent", "Trace", "max_step_m", "read_fcd",
+           "read_instant"]
 
 FloatArray = npt.NDArray[np.float64]
+
+JUMP_SPEED_FACTOR = 2.0
+"""How many times the distance SUMO's speed allows in a step the position may move before it is a jump."""
+JUMP_SLACK_M = 5.0
+"""Metres a position may move in a step beyond the speed bound (an instantaneous lane change: one lane width)."""
 
 
 @dataclass(frozen=True)
@@ -113,12 +130,22 @@ def read_fcd(path: str | Path) -> FcdRead:
     return FcdRead(traces, step, times[-1], sum(len(r) for r in rows.values()))
 
 
+def max_step_m(speed_mps: FloatArray, dt_s: FloatArray) -> FloatArray:
+    """The largest front-bumper displacement (m) that is not a jump, per step between consecutive FCD rows
+    (``speed_mps``: the rows' speeds, m/s, ``(N,)``; ``dt_s``: the steps, s, ``(N - 1,)``; module docstring)."""
+    v_mps = np.maximum(np.abs(speed_mps[1:]), np.abs(speed_mps[:-1]))
+    return np.asarray(JUMP_SPEED_FACTOR * v_mps * dt_s + JUMP_SLACK_M, dtype=np.float64)
+
+
 def _trace(vid: str, rows: list[tuple[float, float, float, float, float, float, str]], step_s: float) -> Trace:
     t = np.array([r[0] for r in rows])
-    gaps = np.flatnonzero(np.diff(t) > 1.5 * step_s)
-    n = int(gaps[0]) + 1 if len(gaps) else len(rows)
-    x, y, angle, speed, pos = (np.array([r[i] for r in rows[:n]], dtype=np.float64) for i in range(1, 6))
-    return Trace(vid, t[:n], x, y, angle, speed, pos, tuple(r[6] for r in rows[:n]), truncated=n < len(rows))
+    x, y, angle, speed, pos = (np.array([r[i] for r in rows], dtype=np.float64) for i in range(1, 6))
+    dt_s = np.diff(t)
+    step_m = np.hypot(np.diff(x), np.diff(y))
+    cuts = np.flatnonzero((dt_s > 1.5 * step_s) | (step_m > max_step_m(speed, dt_s)))
+    n = int(cuts[0]) + 1 if len(cuts) else len(rows)
+    return Trace(vid, t[:n], x[:n], y[:n], angle[:n], speed[:n], pos[:n], tuple(r[6] for r in rows[:n]),
+                 truncated=n < len(rows))
 
 
 @dataclass(frozen=True, slots=True)

@@ -123,7 +123,10 @@ def _stop_offset_m(doc: XmlDoc, elem: ET.Element) -> float:
     return 0.0
 
 
-def _parse_lane(doc: XmlDoc, elem: ET.Element) -> SumoLane:
+def _parse_lane(doc: XmlDoc, elem: ET.Element, internal: bool = False) -> SumoLane:
+    """One ``<lane>``. A normal lane must have a shape of positive length; an ``internal`` (junction) lane may be
+    degenerate (netconvert writes zero-length internal lanes, e.g. ``shape="100,-1.6 100,-1.6"``, where two
+    straight edges meet): it only contributes its points to connection paths."""
     sid = doc.req(elem, "id")
     width = doc.float_attr(elem, "width", DEFAULT_LANE_WIDTH_M)
     if width <= 0.0:  # SUMO writes -1 for "default" in some versions
@@ -133,7 +136,7 @@ def _parse_lane(doc: XmlDoc, elem: ET.Element) -> SumoLane:
         if not (abs(x) < MAX_COORD_M and abs(y) < MAX_COORD_M):  # also rejects nan/inf
             raise doc.error(elem, f"lane shape point ({x}, {y}) is not finite or is beyond {MAX_COORD_M:g} m")
     shape = geom.as_line(raw)
-    if len(shape) < 2:
+    if len(shape) < 2 and not internal:
         raise doc.error(elem, "lane shape has zero length")
     return SumoLane(
         sumo_id=sid,
@@ -158,13 +161,15 @@ def parse_net(doc: XmlDoc) -> SumoNet:
     internal: dict[str, SumoLane] = {}
     for e in root.iter("edge"):
         sid = doc.req(e, "id")
-        lanes = tuple(sorted((_parse_lane(doc, le) for le in e.findall("lane")), key=lambda ln: ln.index))
+        function = e.get("function", "normal")
+        is_internal = function == "internal"
+        lanes = tuple(sorted((_parse_lane(doc, le, is_internal) for le in e.findall("lane")),
+                             key=lambda ln: ln.index))
         if not lanes:
             raise doc.error(e, "edge has no <lane>")
         if [ln.index for ln in lanes] != list(range(len(lanes))):
             raise doc.error(e, f"lane indices {[ln.index for ln in lanes]} are not 0..{len(lanes) - 1}")
-        function = e.get("function", "normal")
-        if function == "internal":
+        if is_internal:
             internal.update((ln.sumo_id, ln) for ln in lanes)
             continue
         if function in SKIPPED_FUNCTIONS:

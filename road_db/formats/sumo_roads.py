@@ -18,6 +18,11 @@ Mapping
   the two outermost lane shapes (resampled at common length fractions if their vertices differ). Lane
   ``centre_offset_m`` is the mean signed lateral distance of the lane shape from that line; width is the lane's
   ``width`` (default 3.2 m, SUMO's default).
+* **Speed limits** (m/s): a lane's is SUMO's lane ``speed``; ``speed="0"`` (which netconvert accepts with a
+  warning) means no limit (``speed_limit_mps`` None). A section's is the highest of its kept lanes' limits; when
+  none of them has one, the schema's default (:class:`~road_db.models.Section`, 13.89 m/s) is used, since a section
+  always has a speed limit (the simulated world plans its speeds from it; the SUMO co-simulation does not use it:
+  there SUMO drives).
 * **Stop line** (``stop_line_s_m`` = section length minus any passenger ``stopOffset``: SUMO lanes end at the
   stop line) when the edge ends at a signalised junction (``traffic_light*`` except ``_unregulated``), at a
   right-before-left, left-before-right or all-way-stop junction, or at another junction (priority, ...) where
@@ -246,11 +251,13 @@ def _sections(net: SumoNet) -> tuple[list[Section], dict[str, F64], dict[str, La
                 index=len(edge.lanes) - 1 - ln.index if net.lefthand else ln.index,
                 width_m=ln.width_m,
                 centre_offset_m=round(mean_offset_m(ref, ln.shape), 3),
-                speed_limit_mps=ln.speed_mps,
+                speed_limit_mps=ln.speed_mps if ln.speed_mps > 0.0 else None,
             )
             for ln in kept
         ]
         db_lanes.sort(key=lambda lane: lane.index)
+        limits_mps = [ln.speed_mps for ln in kept if ln.speed_mps > 0.0]
+        section_limit = {"speed_limit_mps": max(limits_mps)} if limits_mps else {}  # none: the schema's default
         stop = None
         if _has_stop_line(net.junctions.get(edge.to_node), conns_by_edge.get(edge.sumo_id, [])):
             stop = round(max(0.0, length - edge.stop_offset_m), 3)
@@ -263,7 +270,7 @@ def _sections(net: SumoNet) -> tuple[list[Section], dict[str, F64], dict[str, La
                 centreline=[geom.rounded_point(p) for p in ref],
                 lanes=db_lanes,
                 stop_line_s_m=stop,
-                speed_limit_mps=max(ln.speed_mps for ln in kept),
+                **section_limit,
             )
         )
         ref_lines[edge.id] = ref

@@ -5,11 +5,14 @@ subprocess with a router, the imported network's RSUs and OBU workers on loopbac
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from sim.sumo_cosim import SumoCosimError, build_example
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -55,3 +58,43 @@ def test_an_invalid_sumo_config_is_a_clear_error(tmp_path: Path) -> None:
     proc = _cli("--sumo", str(bad), "--duration", "10", "--work-dir", str(tmp_path / "w"), timeout_s=60.0)
     assert proc.returncode == 2 and proc.stderr.strip().startswith("error: ") and "missing.net.xml" in proc.stderr, \
         proc.stderr
+
+
+def _sumo_cli(cwd: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "cvis", "loadtest", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=120.0, check=False, env={**os.environ, "PYTHONPATH": str(REPO)})
+
+
+@pytest.mark.sumo
+def test_sumo_counts_are_sumos_and_a_relative_work_dir_works(tmp_path: Path) -> None:
+    """10 s of the example: SUMO's vehicles are reported (not the --vehicles cap), none can have an OBU yet, and
+    the relative --work-dir is taken from the user's working directory (SUMO runs in the config's)."""
+    proc = _sumo_cli(tmp_path, "--sumo", "example", "--duration", "10", "--work-dir", "w")
+    summary = json.loads((tmp_path / "w" / "run" / "summary.json").read_text(encoding="utf-8"))["sumo"]
+    assert 0 < summary["vehicles"] != 20 and summary["equipped"] == 0, summary
+    assert f"simulated {summary['vehicles']} vehicles for 10 s" in proc.stderr, proc.stderr
+    assert (f"world: SUMO corridor.sumocfg: {summary['vehicles']} vehicles departed within 10 s, 0 with an OBU, "
+            f"{summary['traffic']} traffic (") in proc.stderr, proc.stderr
+    assert "cross no loop" not in proc.stderr, proc.stderr
+    assert proc.returncode == 2, proc.stderr
+    assert f"error: none of the {summary['vehicles']} vehicles can have an OBU" in proc.stderr, proc.stderr
+
+
+@pytest.mark.sumo
+def test_no_departure_within_the_duration_says_so(tmp_path: Path) -> None:
+    example = tmp_path / "late"
+    try:
+        build_example(example)
+    except SumoCosimError as exc:
+        pytest.skip(str(exc))
+    routes = example / "late.rou.xml"
+    routes.write_text('<routes><vType id="car"/><route id="r" edges="WI1 I1I2"/>'
+                      '<vehicle id="v" type="car" route="r" depart="50"/></routes>', encoding="utf-8")
+    cfg = example / "late.sumocfg"
+    cfg.write_text((example / "corridor.sumocfg").read_text(encoding="utf-8").replace("corridor.rou.xml",
+                                                                                        "late.rou.xml"))
+    proc = _sumo_cli(tmp_path, "--sumo", str(cfg), "--duration", "10", "--work-dir", str(tmp_path / "w"))
+    assert proc.returncode == 2, proc.stderr
+    assert "simulated 0 vehicles for 10 s" in proc.stderr, proc.stderr
+    assert "error: no vehicle departed before the end of the run (10 s of simulated time)" in proc.stderr, proc.stderr
+    assert "cross no loop" not in proc.stderr, proc.stderr

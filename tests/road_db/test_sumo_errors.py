@@ -214,3 +214,9 @@ def test_mean_offset_sample_count_is_capped(monkeypatch: pytest.MonkeyPatch) -> 
     assert 0 < seen[-1] <= 5000
     assert sumo_roads.mean_offset_m(ref / 1e6, lane / np.array([1e6, 1.0])) == pytest.approx(-1.6)
     assert seen[-1] == 51  # 50 m lane: one sample per metre, as before
+
+
+def test_a_normal_lane_of_zero_length_is_still_an_error() -> None:
+    """Only internal (junction) lanes may be degenerate: a road lane without length is a broken network."""
+    with pytest.raises(RoadDbError, match=r"z\.net\.xml:3: <lane id=\"e_0\">: lane shape has zero length"):
+        convert_sumo(_one_lane_net("5,-1.6 5,-1.6"), "z.net.xml")

@@ -539,3 +539,56 @@ def test_cli_rejects_a_detector_on_an_unknown_lane(work: Path, nets: dict[str, P
         proc.stderr.strip() == "error: bad.add.xml:2: <e1Detector id=\"x\">: unknown lane 'Z9_0' (not in the network)"
     )
     assert not out.exists()
+
+
+# -- degenerate lanes netconvert writes ----------------------------------------------------------------------------
+
+SHORT_NODES = """<nodes>
+  <node id="A" x="0" y="0"/>
+  <node id="B" x="100" y="0"/>
+  <node id="C" x="101" y="0"/>
+  <node id="D" x="101.3" y="0"/>
+  <node id="E" x="200" y="0"/>
+</nodes>"""
+SHORT_EDGES = """<edges>
+  <edge id="AB" from="A" to="B" numLanes="1" speed="{ab_speed}"/>
+  <edge id="BC" from="B" to="C" numLanes="1" speed="13.9"/>
+  <edge id="CD" from="C" to="D" numLanes="1" speed="13.9"/>
+  <edge id="DE" from="D" to="E" numLanes="1" speed="13.9"/>
+</edges>"""
+"""A straight corridor through priority nodes: netconvert joins the lanes at B with a zero-length internal lane."""
+
+
+def _short_corridor(work: Path, name: str, ab_speed: str = "13.9") -> Path:
+    (work / f"{name}.nod.xml").write_text(SHORT_NODES)
+    (work / f"{name}.edg.xml").write_text(SHORT_EDGES.format(ab_speed=ab_speed))
+    _run("netconvert", "-n", f"{name}.nod.xml", "-e", f"{name}.edg.xml", "-o", f"{name}.net.xml",
+         "--geometry.remove", "false", cwd=work)
+    return work / f"{name}.net.xml"
+
+
+def test_zero_length_internal_lanes_are_accepted(work: Path) -> None:
+    net = _short_corridor(work, "short")
+    internal = {ln.attrib["id"]: ln.attrib["shape"].split() for e in ET.parse(net).getroot().iter("edge")
+                if e.get("function") == "internal" for ln in e}
+    assert len(set(internal[":B_0_0"])) == 1  # what netconvert wrote: a lane whose shape is one point, twice
+    db = import_sumo(net)
+    assert {s.id for s in db.sections} == {"AB", "BC", "CD", "DE"}
+    assert validate(db) == []
+    conns = {(c.from_lane, c.to_lane): c for i in db.intersections for c in i.connections}
+    # every junction here is a point where two lanes meet: no geometry through it
+    assert set(conns) == {("AB_0", "BC_0"), ("BC_0", "CD_0"), ("CD_0", "DE_0")}
+    assert all(c.path == [] for c in conns.values())
+
+
+def test_a_lane_with_speed_zero_has_no_speed_limit(work: Path) -> None:
+    net = _short_corridor(work, "speed0", ab_speed="0")
+    (lane,) = [ln for e in ET.parse(net).getroot().iter("edge") if e.get("id") == "AB" for ln in e]
+    assert float(lane.attrib["speed"]) == 0.0  # netconvert accepts it (with a warning)
+    db = import_sumo(net)
+    sections = {s.id: s for s in db.sections}
+    assert sections["AB"].lanes[0].speed_limit_mps is None
+    assert sections["AB"].speed_limit_mps == pytest.approx(13.89)  # the schema's default: a section always has one
+    assert sections["BC"].lanes[0].speed_limit_mps == pytest.approx(13.9)
+    assert sections["BC"].speed_limit_mps == pytest.approx(13.9)
+    assert validate(db) == []
