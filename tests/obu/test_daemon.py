@@ -49,6 +49,7 @@ from road_db.formats.json import load_road_db
 from road_db.index import RoadIndex
 from rsu.calibration import build_calibration
 from tests.conftest import free_tcp_port
+from tests.obu.replayed_daemon import replay_to_end
 from tests.processes import Proc
 
 REPO = Path(__file__).resolve().parents[2]
@@ -536,25 +537,11 @@ def test_bad_lines_in_a_replayed_log_are_skipped_counted_and_the_rest_replayed(s
 
     log = tmp_path / "car0.log"
     n_frames = _spoiled_copy(sim_run.log, log)
-    settings = load_settings(None, {"vehicle_id": "car0", "can": {"log_file": str(log), "replay": "fast",
-                                                                  "exit_at_end": True, "replay_via": via}})
-    index, profile = load_resources(settings)
-    conf = zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{free_tcp_port()}"]))
-    stop = threading.Event()
-    with zenoh.open(conf) as session:
-        daemon = ObuDaemon(settings, session, index, profile)
-        thread = threading.Thread(target=daemon.run, args=(stop,), daemon=True)
-        thread.start()
-        thread.join(30.0)
-        exited = not thread.is_alive()
-        beat = daemon.heartbeat()
-        stop.set()
-        thread.join(5.0)
-    assert exited, "the replay with exit_at_end did not end"
+    daemon, beat = replay_to_end(log, via=via)
     c = beat.counters
     assert c["feed_bad_lines"] == 4 and c["feed_read_errors"] == 0, c
     assert c["frames"] == c["feed_frames_sent"] == n_frames, c  # every good frame, those after the bad ones too
-    assert c["samples"] == len(read_log_samples(profile, sim_run.log)), c
+    assert c["samples"] == len(read_log_samples(daemon.profile, sim_run.log)), c
     assert "replay_done" in beat.flags and "can_log_damaged" in beat.flags  # the counter and a flag
     assert daemon.feed is not None and daemon.feed.error is not None
     assert f"{log}:501: not a candump frame: 'this is garbage'" in daemon.feed.error

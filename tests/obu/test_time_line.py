@@ -6,7 +6,6 @@ crossing after the step calibrates."""
 from __future__ import annotations
 
 import re
-import threading
 from pathlib import Path
 
 import pytest
@@ -16,10 +15,12 @@ from cvis.net import ZenohSettings, zenoh_config
 from obu.daemon import ObuDaemon
 from obu.sample import MotionSample
 from obu.settings import load_resources, load_settings
+from obu.tracker import Tracker
 from protocol.codec import decode_position_report
 from protocol.position import PositionStatus
 from road_db import default_db_path
 from tests.conftest import free_tcp_port
+from tests.obu.replayed_daemon import replay_to_end
 from tests.obu.test_replay_cli import T0_S, _calibration_line, _crossing_ns, _obu, _write_can_log, true_x
 
 HOUR_S = 3600
@@ -72,21 +73,7 @@ def test_obu_replay_goes_on_on_the_new_time_line_and_calibrates_there(stepped: d
 
 
 def test_the_daemon_restarts_its_time_line_says_so_and_reports_on(stepped: dict[str, Path]) -> None:
-    settings = load_settings(None, {"vehicle_id": "car0", "can": {"log_file": str(stepped["can"]), "replay": "fast",
-                                                                  "exit_at_end": True, "replay_via": "bus"}})
-    index, profile = load_resources(settings)
-    conf = zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{free_tcp_port()}"]))
-    stop = threading.Event()
-    with zenoh.open(conf) as session:
-        daemon = ObuDaemon(settings, session, index, profile)
-        thread = threading.Thread(target=daemon.run, args=(stop,), daemon=True)
-        thread.start()
-        thread.join(30.0)
-        exited = not thread.is_alive()
-        beat = daemon.heartbeat()
-        stop.set()
-        thread.join(5.0)
-    assert exited, "the replay with exit_at_end did not end"
+    _, beat = replay_to_end(stepped["can"])
     c = beat.counters
     assert c["can_time_steps_back"] == 1 and c["time_line_restarts"] == 1, c
     assert c["samples"] == 599, c  # every sample but the one held at the step
@@ -101,34 +88,25 @@ def test_a_tracker_that_raises_is_restarted_and_the_daemon_goes_on(stepped: dict
                                                                    caplog: pytest.LogCaptureFixture) -> None:
     """Fault injection: the tracker raises on its 100th sample (a defect of ours, not the input's). The daemon
     counts it, says so, starts a fresh tracker and goes on with every later sample (the plain half of the log)."""
-    settings = load_settings(None, {"vehicle_id": "car0", "can": {"log_file": str(stepped["can"]), "replay": "fast",
-                                                                  "exit_at_end": True, "replay_via": "bus"}})
-    index, profile = load_resources(settings)
-    conf = zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{free_tcp_port()}"]))
-    stop = threading.Event()
-    with zenoh.open(conf) as session:
-        daemon = ObuDaemon(settings, session, index, profile)
-        faulty = daemon.tracker
-        real_on_sample = faulty.on_sample
+    faulty: list[Tracker] = []
+
+    def inject(daemon: ObuDaemon) -> None:
+        tracker = daemon.tracker
+        faulty.append(tracker)
+        real_on_sample = tracker.on_sample
 
         def on_sample(sample: MotionSample) -> None:
-            if faulty.counters["samples"] == 99:
-                faulty.counters["samples"] += 1
+            if tracker.counters["samples"] == 99:
+                tracker.counters["samples"] += 1
                 raise ZeroDivisionError("injected")
             real_on_sample(sample)
 
-        faulty.on_sample = on_sample  # type: ignore[method-assign]
-        thread = threading.Thread(target=daemon.run, args=(stop,), daemon=True)
-        thread.start()
-        thread.join(30.0)
-        exited = not thread.is_alive()
-        beat = daemon.heartbeat()
-        stop.set()
-        thread.join(5.0)
-    assert exited, "the replay with exit_at_end did not end"
+        tracker.on_sample = on_sample  # type: ignore[method-assign]
+
+    daemon, beat = replay_to_end(stepped["can"], prepare=inject)
     c = beat.counters
     assert c["internal_errors"] == 1 and "internal_errors" in beat.flags, c
-    assert daemon.tracker is not faulty
+    assert daemon.tracker is not faulty[0]
     assert c["samples"] == 599 and c["reports_published"] >= 118, c  # the counters went on, nothing else was lost
     assert "internal error (1): ZeroDivisionError: injected -- the tracker restarts" in caplog.text
 
