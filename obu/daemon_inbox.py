@@ -112,7 +112,11 @@ class Inbox:
         first item when nothing was polled."""
         polled, self._polled = self._polled or [], None
         q = self._queue
-        waiting = q.qsize() + len(polled)  # the depth, not the batch (which max_batch caps)
+        depth = len(q.queue)  # no lock: a deque's length is read atomically (an item put meanwhile waits a turn)
+        if not depth and timeout_s <= 0:  # the usual turn of a polling host: no exception, no lock
+            self.high_water = max(self.high_water, len(polled))
+            return polled
+        waiting = depth + len(polled)  # the depth, not the batch (which max_batch caps)
         try:
             first = q.get(timeout=timeout_s) if timeout_s > 0 and not polled else q.get_nowait()
         except queue.Empty:
