@@ -379,7 +379,8 @@ def run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] | 
               "road_db": str(prepared.road_db), **dict(prepared.options), "run_dir": str(prepared.run_dir)}
     report = build_report(config=config, score=score, actuations=load_actuations(prepared.run_dir),
                           calibrations_received=calib,
-                          reports=[(r.received_ns, r.report.t_ns, r.report.vehicle_id) for r in col.reports],
+                          reports=[(r.received_ns, r.report.t_ns, r.report.vehicle_id, r.report.seq)
+                                   for r in col.reports],
                           final_status=final, processes=procs, offset_ns=system.offset_ns,
                           worker_loops=system.loop_stats())
     return LoadTestResult(report, score, [(t - k[1]) / 1e6 for k, t in first.items()], exits)

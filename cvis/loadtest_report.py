@@ -24,7 +24,7 @@ from cvis.scoring import Actuation, LatencyStats, PositionError, RunScore, laten
 from protocol.status import Heartbeat
 
 __all__ = ["DISTANCE_BINS_M", "REAL_TIME_CRITERIA", "REPORT_SECTIONS", "ProcessStats", "build_report", "distance_rows",
-           "error_row", "finite", "late_after_ms", "real_time_criteria", "real_time_verdict"]
+           "error_row", "finite", "late_after_ms", "position_loss", "real_time_criteria", "real_time_verdict"]
 
 REPORT_SECTIONS = ("config", "calibration", "association", "latency_ms", "accuracy", "by_distance", "loss",
                    "processes", "realtime")
@@ -138,8 +138,25 @@ def real_time_verdict(realtime: Mapping[str, Any], criteria: Mapping[str, float]
     return not why, why
 
 
+def position_loss(published: Mapping[str, int], last_seq: Mapping[str, int],
+                  received: Sequence[tuple[str, int]]) -> dict[str, Any]:
+    """Position reports lost between the OBUs and the collector: ``published[vid]`` reports put by each OBU by its
+    final status answer, whose newest had the envelope seq ``last_seq[vid]`` (0: unknown, every report counts);
+    ``received``: ``(vehicle_id, seq)`` of every report the collector got. Only those up to that seq are counted
+    as received: reports put after the status answer are not in its count and must not hide a loss."""
+    got: dict[str, int] = {}
+    for vid, seq in received:
+        last = last_seq.get(vid, 0)
+        if not last or seq <= last:
+            got[vid] = got.get(vid, 0) + 1
+    pub, rx = sum(published.values()), sum(got.get(v, 0) for v in published)
+    return {"published": pub, "received": rx, "lost": max(pub - rx, 0),
+            "loss_pct": 100.0 * max(pub - rx, 0) / pub if pub else None,
+            "vehicles_with_loss": sorted(v for v, n in published.items() if got.get(v, 0) < n)}
+
+
 def build_report(*, config: Mapping[str, Any], score: RunScore, actuations: Sequence[Actuation],
-                 calibrations_received: Sequence[tuple[str, int]], reports: Sequence[tuple[int, int, str]],
+                 calibrations_received: Sequence[tuple[str, int]], reports: Sequence[tuple[int, int, str, int]],
                  final_status: Mapping[str, Heartbeat | None], processes: Sequence[ProcessStats],
                  offset_ns: int, worker_loops: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
     """The load test report (sections :data:`REPORT_SECTIONS`).
@@ -170,7 +187,7 @@ def build_report(*, config: Mapping[str, Any], score: RunScore, actuations: Sequ
         "unknown": sum(len(s.unknown) for s in score.association.values()),
         "missed_pct": 100.0 * score.missed / crossings if crossings else None, "wrong_items": wrong,
     }
-    lags_ns = [rx - t for rx, t, _ in reports]
+    lags_ns = [rx - t for rx, t, _, _ in reports]
     loops = worker_loops or {}
     # every (OBU, calibration) it heard: arrival in the OBU's process minus actuation (cvis.loadtest_worker)
     rx_ns = [1000 * int(us) for lp in loops.values() for us in lp.get("calibration_rx_us", ())]
@@ -184,15 +201,10 @@ def build_report(*, config: Mapping[str, Any], score: RunScore, actuations: Sequ
     accuracy: dict[str, Any] = {"all": error_row(every)}
     for status in sorted({e.status for e in every}):
         accuracy[status] = error_row([e for e in every if e.status == status])
-    received_by_vid: dict[str, int] = {}
-    for _, _, vid in reports:
-        received_by_vid[vid] = received_by_vid.get(vid, 0) + 1
-    published = {vid: c["reports_published"] for vid, c in obu_counts.items()}
-    pos_pub, pos_rx = sum(published.values()), sum(received_by_vid.get(v, 0) for v in published)
     loss = {
-        "positions": {"published": pos_pub, "received": pos_rx, "lost": max(pos_pub - pos_rx, 0),
-                      "loss_pct": 100.0 * max(pos_pub - pos_rx, 0) / pos_pub if pos_pub else None,
-                      "vehicles_with_loss": sorted(v for v, n in published.items() if received_by_vid.get(v, 0) < n)},
+        "positions": position_loss({vid: c["reports_published"] for vid, c in obu_counts.items()},
+                                   {vid: c.get("last_report_seq", 0) for vid, c in obu_counts.items()},
+                                   [(vid, seq) for _, _, vid, seq in reports]),
         "calibrations": {"expected": len(expected), "received": len(got & expected), "lost": len(expected - got)},
         "unanswered_status": list(score.counts.unanswered),
     }

@@ -341,7 +341,9 @@ def fix_latencies_ns(received: Iterable[tuple[int, PositionReport]]) -> list[int
 # --- counts --------------------------------------------------------------------------------------------------------
 
 OBU_COUNTERS = ("calibrations_received", "calibrations_accepted", "calibrations_rejected", "calibrations_ambiguous",
-                "duplicates", "reports_published")
+                "duplicates", "reports_published", "last_report_seq")
+GAUGES = frozenset({"last_report_seq"})
+"""Counters that are a value, not a count: the newest over a daemon's runs, not their sum."""
 RSU_COUNTERS = ("actuations_seen", "messages_sent", "calibrations_held", "calibrations_expired",
                 "calibrations_unheard")
 
@@ -377,7 +379,8 @@ def calibration_counts(final: Mapping[str, Heartbeat | None], retired: Mapping[s
             table, names = (counts.rsu, RSU_COUNTERS) if hb.role == "rsu" else (counts.obu, OBU_COUNTERS)
             row = table.setdefault(hb.daemon_id, dict.fromkeys(names, 0))
             for n in names:
-                row[n] += hb.counters.get(n, 0)
+                v = hb.counters.get(n, 0)
+                row[n] = max(row[n], v) if n in GAUGES else row[n] + v
     return CalibrationCounts(counts.rsu, counts.obu, tuple(unanswered))
 
 

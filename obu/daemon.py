@@ -45,7 +45,8 @@ On the network, for vehicle ``V``
 * ``cvis/v1/latest/V`` -- queryable answering with the last report's bytes (an error reply before the first);
 * ``cvis/v1/alive/obu/V`` -- liveliness token;
 * ``cvis/v1/status/obu/V`` -- queryable answering with a :class:`protocol.status.Heartbeat`: counters (``frames``,
-  ``samples``, ``calibrations_received`` / ``_accepted`` / ``_rejected`` / ``_ambiguous``, ``reports_published``,
+  ``samples``, ``calibrations_received`` / ``_accepted`` / ``_rejected`` / ``_ambiguous``, ``reports_published``
+  (and the gauge ``last_report_seq``, the seq of the newest report put),
   ``bad_messages`` (bad payloads + key mismatches + messages the tracker found inconsistent with the database),
   ``queue_high_water``, ``queue_overflow``, the decisions by reason ``decision_<decision>_<reason>``, the CAN
   decoder's ``can_*``, the feed's ``feed_*``, the state file's ``state_*``); flags ``status_<status>``,

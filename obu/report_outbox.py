@@ -33,23 +33,25 @@ class ReportOutbox:
     """Reports waiting to be put on ``cvis/v1/position/{section}/{vehicle}`` (:data:`protocol.keys.POSITION_QOS`).
 
     :meth:`add` queues one (encoded) report; :meth:`flush` puts every queued one in order, declaring each key's
-    publisher on first use and keeping it. ``counters`` (shared with the daemon) gets ``reports_published`` and
-    ``publish_errors``; ``warn(code, message)`` is called for a failed put (the report is dropped: the stream only
-    ever needs the newest). At most ``max_pending`` reports wait (older ones are dropped, counted in
-    ``reports_dropped_unflushed``), so a host that never flushes cannot grow memory without bound.
+    publisher on first use and keeping it. ``counters`` (shared with the daemon) gets ``reports_published``,
+    ``last_report_seq`` (a gauge: the envelope seq of the newest report put, so a subscriber can tell which of the
+    published reports it should have had by a status query) and ``publish_errors``; ``warn(code, message)`` is
+    called for a failed put (the report is dropped: the stream only ever needs the newest). At most
+    ``max_pending`` reports wait (older ones are dropped, counted in ``reports_dropped_unflushed``), so a host that
+    never flushes cannot grow memory without bound.
     """
 
     def __init__(self, session: zenoh.Session, counters: dict[str, int], warn: Callable[[str, str], None],
                  max_pending: int = 1000) -> None:
         self.session = session
         self.counters = counters
-        for name in ("reports_published", "publish_errors", "reports_dropped_unflushed"):
+        for name in ("reports_published", "publish_errors", "reports_dropped_unflushed", "last_report_seq"):
             counters.setdefault(name, 0)
         self._warn = warn
         self._max_pending = max_pending
         self._keys: dict[str | None, str] = {}
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._pending: list[tuple[str, bytes]] = []
+        self._pending: list[tuple[str, bytes, int]] = []
 
     def add(self, report: PositionReport, data: bytes) -> None:
         """Queue ``data`` (the encoded ``report``) for the next :meth:`flush`."""
@@ -60,7 +62,7 @@ class ReportOutbox:
         if len(pending) >= self._max_pending:
             del pending[0]
             self.counters["reports_dropped_unflushed"] += 1
-        pending.append((key, data))
+        pending.append((key, data, report.seq))
 
     @property
     def pending(self) -> int:
@@ -73,7 +75,8 @@ class ReportOutbox:
             return 0
         pending, self._pending = self._pending, []
         put = 0
-        for key, data in pending:
+        last_seq = self.counters["last_report_seq"]
+        for key, data, seq in pending:
             try:
                 pub = self._publishers.get(key)
                 if pub is None:
@@ -84,7 +87,9 @@ class ReportOutbox:
                 self._warn("publish_error", f"publishing on {key}: {exc}")
             else:
                 put += 1
+                last_seq = max(last_seq, seq)
         self.counters["reports_published"] += put
+        self.counters["last_report_seq"] = last_seq
         return put
 
     def undeclare_all(self) -> None:

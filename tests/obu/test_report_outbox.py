@@ -67,7 +67,9 @@ def test_reports_wait_for_the_flush_and_leave_in_order_on_their_keys() -> None:
         time.sleep(0.3)
         with lock:
             assert got == []  # nothing leaves before the flush
+        assert counters["last_report_seq"] == probe.seq  # queued is not put
         assert outbox.flush() == 4
+        assert counters["last_report_seq"] == max(r.seq for r in reports)
         assert outbox.pending == 0 and outbox.flush() == 0
         assert _wait(lambda: len(got) == 4)
         sub.undeclare()
