@@ -36,6 +36,7 @@ from cvis.loadtest_report import ProcessStats, build_report, late_after_ms
 from cvis.loadtest_worker import ObuSpec, WorkerProcess, WorkerSpec
 from cvis.scoring import PositionError, RunScore
 from cvis.system import DaemonProcess, ExitInfo, System, SystemConfig, SystemRunError, load_actuations
+from cvis.termination import sigterm_raises
 from protocol.status import Heartbeat
 
 __all__ = ["CAN_RATE_RANGE_HZ", "LoadSystem", "LoadTestConfig", "LoadTestResult", "PreparedWorld", "Progress",
@@ -296,7 +297,14 @@ def run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] | 
                  on_message: Callable[[str], None] | None = None,
                  world: WorldWriter = simulated_world) -> LoadTestResult:
     """Write the world, run, score (module docstring). :class:`SystemRunError` when a process fails;
-    ``ValueError`` for a world that cannot be built."""
+    ``ValueError`` for a world that cannot be built. SIGTERM (in the main thread) raises
+    :class:`cvis.termination.Terminated` and stops every process started, as Ctrl-C does."""
+    with sigterm_raises():
+        return _run_loadtest(cfg, on_progress, on_message, world)
+
+
+def _run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] | None,
+                  on_message: Callable[[str], None] | None, world: WorldWriter) -> LoadTestResult:
     say = on_message or (lambda _m: None)
     run_dir = cfg.work_dir / "run"
     t_sim = time.monotonic()
