@@ -24,6 +24,7 @@ from rich.console import Console
 from rich.table import Table
 
 from cvis.errors import CliError, check_output_file
+from cvis.termination import sigterm_raises
 
 if TYPE_CHECKING:
     from obu.eval_real import Drive, RealGoal
@@ -150,8 +151,9 @@ def paper_cmd(
         def tick(label: str) -> None:
             progress.update(task, advance=1, description=f"{label:<40s}")
 
-        report = pt.run_experiments(index, plan, trials_scale=trials_scale, progress=tick,
-                                    keep_plot_runs=plot_dir is not None, workers=workers)
+        with sigterm_raises():  # a kill ends the worker pool too (its context terminates it)
+            report = pt.run_experiments(index, plan, trials_scale=trials_scale, progress=tick,
+                                        keep_plot_runs=plot_dir is not None, workers=workers)
     wall_s = time.perf_counter() - t0
     out = _stdout_console()
     out.print(_paper_table(report))

@@ -1,5 +1,5 @@
-"""``cvis loadtest`` stopped by SIGTERM (``kill``, ``timeout``) stops every process it started and removes its
-temporary directory (before, the router, the RSUs and the workers went on running, re-parented to init)."""
+
+
 
 from __future__ import annotations
 
@@ -52,3 +52,29 @@ def test_sigterm_mid_run_stops_every_child_and_removes_the_work_dir() -> None:
         p.kill()
     assert left == []
     assert not work_dir.exists()
+
+
+@pytest.mark.slow
+def test_sigterm_ends_the_worker_pool_of_eval_paper() -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "cvis", "eval", "paper", "--workers", "2", "--quiet"], cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    children: list[psutil.Process] = []
+    try:
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and len(children) < 3:  # the pool's two workers and the manager
+            time.sleep(0.5)
+            children = psutil.Process(proc.pid).children(recursive=True)
+        assert len(children) >= 3, children
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=60.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert rc != 0
+    _, alive = psutil.wait_procs(children, timeout=10.0)
+    left = [(p.pid, " ".join(p.cmdline()[-4:])) for p in alive]
+    for p in alive:
+        p.kill()
+    assert left == []
