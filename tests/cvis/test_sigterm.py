@@ -1,5 +1,6 @@
-
-
+"""Commands that start processes, stopped by SIGTERM (``kill``, ``timeout``): ``cvis loadtest`` stops every process
+it started and removes its temporary directory, ``cvis eval paper`` ends its worker pool (before, they went on
+running, re-parented to init)."""
 
 from __future__ import annotations
 
