@@ -1,11 +1,13 @@
 """The ``cvis`` command: one typer app that mounts each package's commands.
 
 Argument parsing only; the work is in the packages. A :class:`cvis.errors.CliError` (or a ``ValueError`` from
-validating user input in a command) becomes ``error: <message>`` on stderr and a non-zero exit.
+validating user input in a command) becomes ``error: <message>`` on stderr and a non-zero exit; click's usage
+errors (an unknown option or command, a missing or bad value) become ``error: <command>: <message>``, exit 2.
 """
 
 from __future__ import annotations
 
+import difflib
 import logging
 import sys
 from typing import Annotated
@@ -103,15 +105,57 @@ def run(typer_app: typer.Typer, argv: list[str] | None = None, prog_name: str | 
     except KeyboardInterrupt:
         return 130
     except Exception as exc:
-        # click's own usage errors (typer vendors click, so match by shape, not by class).
+        # click's own errors (typer vendors click, so match by shape, not by class).
         show = getattr(exc, "show", None)
-        if callable(show) and isinstance(getattr(exc, "exit_code", None), int):
-            show()
-            return int(exc.exit_code)  # type: ignore[attr-defined]
+        exit_code = getattr(exc, "exit_code", None)
+        if callable(show) and isinstance(exit_code, int):
+            if type(exc).__name__ == "NoArgsIsHelpError":  # a group without its command: its help
+                show()
+                return exit_code
+            typer.echo(f"error: {_usage_error_text(exc, _command_path(typer_app, argv, prog_name))}", err=True)
+            return 2 if exit_code == 2 else exit_code
         if type(exc).__name__ == "Abort":
             return 130
         raise
     return rc if isinstance(rc, int) else 0
+
+
+def _command_path(typer_app: typer.Typer, argv: list[str] | None, prog_name: str | None) -> str:
+    """The command ``argv`` names (``cvis sim run``): for the click errors raised without a context."""
+    cmd = typer.main.get_command(typer_app)
+    words = [prog_name or cmd.name or "cvis"]
+    for token in sys.argv[1:] if argv is None else argv:
+        commands = getattr(cmd, "commands", None)
+        if not isinstance(commands, dict):
+            break
+        if token.startswith("-"):  # the root's own options (-v) take no value
+            continue
+        if token not in commands:
+            break
+        words.append(token)
+        cmd = commands[token]
+    return " ".join(words)
+
+
+def _usage_error_text(exc: Exception, fallback: str) -> str:
+    """``<command>: <click's message>`` on one line; a "Possible options" list only of names close to the one
+    typed (click's own list can be unrelated: ``--bogus`` -> ``--out``)."""
+    ctx = getattr(exc, "ctx", None)
+    command = getattr(ctx, "command_path", None) or fallback
+    possibilities = getattr(exc, "possibilities", None)
+    option = getattr(exc, "option_name", None)
+    if possibilities and isinstance(option, str):
+        close = [p for p in possibilities if _similar(option, p)]
+        exc.possibilities = close  # type: ignore[attr-defined]
+    format_message = getattr(exc, "format_message", None)
+    message = str(format_message()) if callable(format_message) else str(exc)
+    return f"{command}: {' '.join(message.split())}"
+
+
+def _similar(typed: str, name: str) -> bool:
+    """Whether option ``name`` is a plausible correction of ``typed`` (a typo or a prefix, dashes aside)."""
+    a, b = typed.lstrip("-").lower(), name.lstrip("-").lower()
+    return bool(a) and (b.startswith(a) or a.startswith(b) or difflib.SequenceMatcher(None, a, b).ratio() >= 0.75)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -36,7 +36,7 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from cvis.errors import CliError
+from cvis.errors import CliError, check_output_dir
 from cvis.net import ZenohSettings, zenoh_config
 from cvis.pubsub import declare_publisher
 from cvis.scoring import AccuracyRow, RunScore
@@ -323,6 +323,8 @@ def demo(
     out: Annotated[Path | None, typer.Option("--out", help="keep the sim run, logs and state files here")] = None,
 ) -> None:
     """Run the main job on the bundled default data: the networked system with simulated cars, scored."""
+    if out is not None:
+        check_output_dir(out, "--out")  # now, not after the first stages
     path = road_db_path or default_db_path()
     db = load_road_db(path)
     index = RoadIndex.build(db)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 
@@ -39,3 +40,33 @@ def check_output_file(path: Path, option: str) -> None:
         raise CliError(f"{option} {path}: {parent} is not a directory")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise CliError(f"{option} {path}: cannot write in {parent}")
+
+
+def check_output_dir(path: Path, option: str) -> None:
+    """Before any work: ``path`` is a directory files can be written in, or one that can be created, else a
+    :class:`CliError` naming ``option``. Tried for real (a temporary file in it, or the missing directories made
+    and removed again: permissions alone do not tell, e.g. under ``/proc`` as root); nothing is left behind."""
+    if path.exists():
+        if not path.is_dir():
+            raise CliError(f"{option} {path}: exists and is not a directory")
+        try:
+            with tempfile.TemporaryFile(dir=path):
+                pass
+        except OSError as exc:
+            raise CliError(f"{option} {path}: cannot write in it: {exc.strerror or exc}") from None
+        return
+    missing = [path]
+    while not missing[-1].parent.exists() and missing[-1].parent != missing[-1]:
+        missing.append(missing[-1].parent)
+    if not missing[-1].parent.is_dir():
+        raise CliError(f"{option} {path}: {missing[-1].parent} is not a directory")
+    made: list[Path] = []
+    try:
+        for directory in reversed(missing):
+            directory.mkdir()
+            made.append(directory)
+    except OSError as exc:
+        raise CliError(f"{option} {path}: cannot create the directory: {exc.strerror or exc}") from None
+    finally:
+        for directory in reversed(made):
+            directory.rmdir()

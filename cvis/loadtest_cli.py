@@ -132,7 +132,7 @@ def parse_lanes(text: str) -> tuple[int, ...]:
 
 @app.command("loadtest")
 def loadtest(
-    vehicles: Annotated[int | None, typer.Option("--vehicles", "-n", help="simulated vehicles [default: 20]")] = None,
+    vehicles: Annotated[int | None, typer.Option("--vehicles", "-n", help=r"simulated vehicles \[default: 20]")] = None,
     duration: Annotated[float, typer.Option("--duration", help="simulated seconds, in [10, 3600]")] = 60.0,
     road_db: Annotated[Path | None, typer.Option("--road-db", help="road database (default: the bundled corridor; "
                                                  "any valid database hosts the scenario's topology streams)")] = None,

@@ -26,13 +26,22 @@ def schema() -> None:
 
 @app.command("validate")
 def validate_cmd(file: FileArg) -> None:
-    """List every problem of a database file (exit 1 if any; exit 2 if it cannot be read)."""
+    """List every problem of a database file, schema violations included (exit 1 if any; exit 2 if it cannot be
+    read or is not a JSON object)."""
+    from road_db.errors import RoadDbError
     from road_db.formats.json import load_road_db
     from road_db.index import RoadIndex
     from road_db.summary import headline
     from road_db.validate import validate
 
-    db = load_road_db(file)
+    try:
+        db = load_road_db(file)
+    except RoadDbError as exc:
+        if not exc.field_paths:  # unreadable, not UTF-8, not JSON, not an object: exit 2 (cvis.cli.run)
+            raise
+        typer.echo(str(exc))  # one line per schema violation, "FILE: field.path: message"
+        typer.echo(f"{file}: {len(exc.field_paths)} problem(s)", err=True)
+        raise typer.Exit(1) from None
     problems = validate(db)
     for problem in problems:
         typer.echo(str(problem))

@@ -9,7 +9,7 @@ from typing import Annotated, Any
 
 import typer
 
-from cvis.errors import CliError
+from cvis.errors import CliError, check_output_dir
 
 MAX_DURATION_S = 86_400.0
 """The longest run `cvis sim run --duration` takes (a day of simulated time)."""
@@ -86,8 +86,7 @@ def run_cmd(
         raise CliError(f"--report {report!r}: use on or off")
     if duration is not None and not duration <= MAX_DURATION_S:  # also NaN and inf
         raise CliError(f"--duration {duration:g}: at most {MAX_DURATION_S:g} s")
-    if out.exists() and not out.is_dir():
-        raise CliError(f"--out {out}: exists and is not a directory")
+    check_output_dir(out, "--out")  # now, not after the simulation
     index = RoadIndex.build(load_road_db(road_db or default_db_path()))
     prof = find_profile(profile)
     scen = build_scenario(scenario, index, seed, sensors=sensors, profile=prof.name, **_parse_options(option))

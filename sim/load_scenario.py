@@ -37,11 +37,12 @@ and cars in one spawn lane depart at least ``lane_gap_s`` apart (the travel time
 loop row, ~5 s, plus a margin; 8 s more after a turning car); no lane change happens before the first row; and the
 first loops of the two spawn points are crossed by no other stream. Spawn attempts are bounded
 (``40 * vehicles + 4000``): when the green windows within ``duration_s`` cannot take every car, ``ValueError`` says
-how many fit.
+how many fit and the shortest duration that takes them all (the same placement run without a horizon).
 """
 
 from __future__ import annotations
 
+import math
 import random
 from dataclasses import dataclass
 from typing import Any
@@ -171,6 +172,8 @@ class _Planner:
         self.specs: list[VehicleSpec] = []
         self.groups: dict[str, int] = {}
         self._routes: dict[str, Route] = {}
+        self.last_s = 0.0
+        """The spawn time of the last group placed (the horizon that group needs)."""
 
     def allowed(self, lane_index: int) -> bool:
         return self.lanes is None or lane_index in self.lanes
@@ -294,9 +297,8 @@ def load_scenario(index: RoadIndex, seed: int = 0, **options: Any) -> Scenario:
         _topology_traffic(plan, n, duration_s, float(opts["tail_s"]))
     if placed < n:
         if corridor:
-            most = max_vehicles(duration_s, float(opts["lane_gap_s"]), float(opts["tail_s"]), lanes)
-            why = (f"spawn lanes one car per {opts['lane_gap_s']:g} s during their green; at most about {most}): "
-                   f"give a longer duration")
+            why = (f"the spawn lanes take one car per {opts['lane_gap_s']:g} s during their green): "
+                   + _corridor_advice(index, seed, opts, lanes, n))
         else:
             why = ("the start-hint rule closes a spawn point once any car could reach its first loop; "
                    f"{index.db.name or 'this database'}): give a longer duration, more lanes, or a bigger network "
@@ -307,6 +309,20 @@ def load_scenario(index: RoadIndex, seed: int = 0, **options: Any) -> Scenario:
                     {"vehicles": n, "duration_s": duration_s, "headway_s": float(opts["headway_s"]),
                      "streams": "corridor" if corridor else "topology",
                      "lanes": sorted(lanes) if lanes is not None else None, "groups": dict(plan.groups)})
+
+
+def _corridor_advice(index: RoadIndex, seed: int, opts: dict[str, Any], lanes: frozenset[int] | None,
+                     n: int) -> str:
+    """What to change when the corridor's streams cannot take ``n`` cars: the shortest duration that takes them
+    with this seed and these options. Exact, not an estimate: the placement does not depend on the horizon but to
+    stop at it, so one run without a horizon places the same cars in the same order (up to the attempt bound)."""
+    plan = _Planner(index, seed, opts, lanes)
+    placed = _corridor_traffic(plan, n, float("inf"))
+    if placed < n:
+        where = "" if lanes is None else f" in lanes {', '.join(map(str, sorted(lanes)))}"
+        return (f"no duration takes {n} (the spawn attempts run out after {placed} cars{where}): give fewer cars"
+                + ("" if lanes is None else " or more lanes"))
+    return f"give a duration of at least {math.ceil(plan.last_s + float(opts['tail_s'])):d} s, or fewer cars"
 
 
 def capacity(index: RoadIndex, duration_s: float, seed: int = 0, **options: Any) -> int:
@@ -327,6 +343,7 @@ def _corridor_traffic(plan: _Planner, n: int, horizon_s: float) -> int:
         group = rng.choice(("single", "single", "pair", "platoon", "turn"))
         side = rng.choice(("e", "w"))
         if _place(plan, group, side, t_s, n - len(plan.specs)):
+            plan.last_s = t_s
             misses = 0
             continue
         misses += 1

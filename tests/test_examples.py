@@ -63,3 +63,17 @@ def test_lane_neighbours_lists_the_cars_of_its_section_per_lane() -> None:
     full = "e_link: e_link_1: a 176.6 m, b 188.6 m (gap 12.0 m); e_link_2: c 181.6 m"
     assert full in lines, out
     assert "f " not in out and " d " not in out and " e " not in out
+
+
+def test_gitignore_covers_what_the_documented_commands_write() -> None:
+    """`cvis obu run --config obu/examples/obu.toml` writes its state file beside the config (``path`` in it) and
+    `cvis sim run ... --out run/` writes run/: neither belongs in the checkout."""
+    import fnmatch
+    import tomllib
+
+    patterns = (REPO / ".gitignore").read_text(encoding="utf-8").split()
+    config = tomllib.loads((REPO / "obu" / "examples" / "obu.toml").read_text(encoding="utf-8"))
+    state = [v["path"] for v in config.values() if isinstance(v, dict) and "path" in v]
+    assert state == ["obu_state_car0.json"]
+    assert any(fnmatch.fnmatch(f"obu/examples/{state[0]}", p) for p in patterns)
+    assert "/run/" in patterns

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -210,3 +212,19 @@ def test_collector_records_reports_counts_bad_payloads_and_gives_up_on_silent_da
         assert time.monotonic() - t0 < 2.5
     assert [r.report for r in col.reports] == [report] and col.latest["car"] == report
     assert col.bad == 1 and "cvis/v1/calibration/e_link/lp_e_link_1" in col.last_bad
+
+
+@pytest.mark.parametrize("make", ["proc", "file"])
+def test_demo_checks_its_output_directory_before_any_stage(tmp_path: Path, make: str) -> None:
+    """`cvis demo --out DIR` names `--out` when DIR cannot be made, and before stage 1 (it used to fail with a bare
+    `[Errno 2] ...` once the router exchange had run)."""
+    if make == "proc" and not Path("/proc/self").is_dir():
+        pytest.skip("needs Linux /proc")
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    out = Path("/proc/x") if make == "proc" else a_file / "run"
+    proc = subprocess.run([sys.executable, "-m", "cvis", "demo", "--out", str(out)], capture_output=True, text=True,
+                          timeout=60, check=False)
+    assert proc.returncode == 2
+    assert proc.stderr.startswith(f"error: --out {out}: "), proc.stderr
+    assert "Road database" not in proc.stdout and "Zenoh router" not in proc.stdout

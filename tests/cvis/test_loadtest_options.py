@@ -5,6 +5,7 @@ table and plot are checked."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -92,3 +93,21 @@ def test_a_tiny_sweep_writes_one_json_with_every_size(tmp_path: Path) -> None:
     assert "sweep 1/3: 2 vehicles" in proc.stderr and "sweep 3/3: 300 vehicles" in proc.stderr
     assert "largest N that held real time" in proc.stdout
     assert (plots / "sweep.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_too_many_cars_for_the_duration_names_one_that_fits() -> None:
+    """`cvis loadtest --vehicles 10 --duration 30` (the README's size in a shorter run): the count and the duration
+    that takes them, not an estimate contradicting the count."""
+    proc = subprocess.run([sys.executable, "-m", "cvis", "loadtest", "--vehicles", "10", "--duration", "30"],
+                          capture_output=True, text=True, cwd=REPO, timeout=120, check=False)
+    assert proc.returncode == 2, proc.stderr
+    assert "error: scenario 'load': only 8 of 10 cars fit in 30 s (" in proc.stderr, proc.stderr
+    assert "give a duration of at least 31 s" in proc.stderr and "at most about" not in proc.stderr
+
+
+def test_help_shows_the_default_number_of_vehicles() -> None:
+    proc = subprocess.run([sys.executable, "-m", "cvis", "loadtest", "--help"], capture_output=True, text=True,
+                          cwd=REPO, timeout=60, check=False, env={**os.environ, "COLUMNS": "200"})
+    assert proc.returncode == 0, proc.stderr
+    (line,) = [ln for ln in proc.stdout.splitlines() if "--vehicles" in ln and "simulated vehicles" in ln]
+    assert "[default: 20]" in line, line

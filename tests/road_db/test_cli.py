@@ -55,9 +55,25 @@ def test_validate_unreadable_file_exits_2(tmp_path: Path) -> None:
                                                                                 "width_m": -3, "centre_offset_m": 0}]}]}
     schema_bad = tmp_path / "schema_bad.json"
     schema_bad.write_text(json.dumps(data), encoding="utf-8")
-    res = run("validate", str(schema_bad))
+    res = run("show", str(schema_bad))  # a command that needs the database: it cannot be read
     assert res.returncode == 2
     assert res.stderr.startswith(f"error: {schema_bad}: sections[0].lanes[0].width_m: Input should be greater than 0")
+    res = run("validate", str(tmp_path))
+    assert res.returncode == 2 and res.stderr.startswith(f"error: {tmp_path}: cannot read"), res.stderr
+
+
+def test_validate_schema_violations_are_problems_exit_1(tmp_path: Path) -> None:
+    """`validate` lists a file that fails the schema like any other problem: exit 1, as its --help says (exit 2 is
+    for a file that cannot be read)."""
+    data = {"sections": [{"id": "a", "centreline": [[0, 0], [1, 0]], "lanes": [{"id": "a_0", "index": 0,
+                                                                                "width_m": -3, "centre_offset_m": 0}]}]}
+    schema_bad = tmp_path / "schema_bad.json"
+    schema_bad.write_text(json.dumps(data), encoding="utf-8")
+    res = run("validate", str(schema_bad))
+    assert res.returncode == 1, res.stderr
+    assert res.stdout.startswith(f"{schema_bad}: sections[0].lanes[0].width_m: Input should be greater than 0")
+    assert f"{schema_bad}: 1 problem(s)" in res.stderr
+    assert "(exit 1 if any; exit 2 if it cannot be read" in " ".join(run("validate", "--help").stdout.split())
 
 
 def test_show() -> None:
@@ -101,6 +117,11 @@ def test_python_dash_m_road_db() -> None:
                          text=True, timeout=60, check=False)
     assert res.returncode == 0, res.stderr
     assert res.stdout.startswith("ok: 16 sections")
+    res = subprocess.run([sys.executable, "-m", "road_db", "validate", "--bogus"], capture_output=True, text=True,
+                         timeout=60, check=False)
+    assert (res.returncode, res.stderr) == (2, "error: python -m road_db validate: No such option: --bogus\n")
+    res = run("validate")
+    assert (res.returncode, res.stderr) == (2, "error: cvis roaddb validate: Missing argument 'file'.\n")
 
 
 @pytest.mark.parametrize("name", ["", "noext", "roads.txt"])

@@ -7,6 +7,7 @@ OBU's start hint names -- is crossed by another car between that car's departure
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -146,3 +147,24 @@ def test_a_blocked_mandatory_lane_change_waits_behind_instead_of_cutting_across(
     write_run(RING, sc, tmp_path / "run")
     t_s, a, b, d_m = _closest_bodies(tmp_path / "run")
     assert d_m > 2.5, f"{a} and {b} {d_m:.2f} m apart at {t_s:.2f} s"
+
+
+@pytest.mark.parametrize(("n", "duration_s", "placed"), [(10, 30.0, 8), (10, 20.0, 5), (30, 30.0, 8)])
+def test_too_many_cars_names_the_duration_that_takes_them(n: int, duration_s: float, placed: int) -> None:
+    """The error says how many fit and the shortest duration that fits ``n`` (the same placement: it fits, one
+    second less does not), no estimate contradicting the count."""
+    with pytest.raises(ValueError, match=rf"only {placed} of {n} cars fit in {duration_s:g} s ") as err:
+        load_scenario(CORRIDOR, 0, vehicles=n, duration_s=duration_s)
+    assert "at most about" not in str(err.value)
+    match = re.search(r"give a duration of at least (\d+) s", str(err.value))
+    assert match, str(err.value)
+    enough = int(match.group(1))
+    assert len(load_scenario(CORRIDOR, 0, vehicles=n, duration_s=enough).vehicles) == n
+    with pytest.raises(ValueError, match=rf"of {n} cars fit in {enough - 1} s"):
+        load_scenario(CORRIDOR, 0, vehicles=n, duration_s=enough - 1)
+
+
+def test_too_many_cars_for_any_duration_says_so() -> None:
+    with pytest.raises(ValueError, match=r"no duration takes 600 \(the spawn attempts run out after \d+ cars in lanes "
+                                         r"0\): give fewer cars or more lanes"):
+        load_scenario(CORRIDOR, 1, vehicles=600, duration_s=30.0, lanes=[0])

@@ -98,3 +98,31 @@ def test_frames_on_a_virtual_bus_keep_the_sim_times(index: RoadIndex, ecu_models
     finally:
         tx.shutdown()
         rx.shutdown()
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux /proc (a directory nothing can be made in)")
+def test_cli_names_an_output_directory_that_cannot_be_made() -> None:
+    """`--out /proc/x`: the error names the option, before any simulation (was a bare `[Errno 2] ...`)."""
+    proc = subprocess.run([sys.executable, "-m", "cvis", "sim", "run", "--scenario", "corridor", "--out", "/proc/x",
+                           "-q"], cwd=REPO, capture_output=True, text=True, timeout=60, check=False)
+    assert proc.returncode == 2
+    assert proc.stderr == "error: --out /proc/x: cannot create the directory: No such file or directory\n"
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["cvis", "sim", "run", "--bogus"], "error: cvis sim run: No such option: --bogus\n"),  # no unrelated "--out"
+    (["cvis", "sim", "run", "--scenari", "x"],
+     "error: cvis sim run: No such option: --scenari (Possible options: --scenario)\n"),
+    (["cvis", "sim", "run", "--scenario", "turn", "--out"], "error: cvis sim run: Option '--out' requires an "
+                                                            "argument.\n"),
+    (["cvis", "sim", "walk"], "error: cvis sim: No such command 'walk'.\n"),
+    (["sim", "run", "--seed", "x"], "error: python -m sim run: Invalid value for '--seed': Input should be a valid "
+                                    "integer, unable to parse string as an integer\n"),
+])
+def test_usage_errors_are_one_error_line_exit_2(argv: list[str], message: str) -> None:
+    """Click's usage errors in the project's format: `error: <command>: <what>`, exit 2, for `cvis` and
+    `python -m sim` alike."""
+    proc = subprocess.run([sys.executable, "-m", *argv[:1], *argv[1:]], cwd=REPO, capture_output=True, text=True,
+                          timeout=60, check=False)
+    assert proc.returncode == 2
+    assert proc.stderr == message
