@@ -16,6 +16,7 @@ import typer
 
 from cvis.errors import CliError, describe_validation_error
 from cvis.net import DEFAULT_ROUTER_ENDPOINT, ZenohSettings
+from cvis.termination import Terminated, terminated
 
 app = typer.Typer(
     name="cvis",
@@ -94,6 +95,8 @@ def run(typer_app: typer.Typer, argv: list[str] | None = None, prog_name: str | 
     """Run a typer app, turning user errors into ``error: <message>`` and an exit code."""
     try:
         rc = typer_app(args=argv, prog_name=prog_name, standalone_mode=False)
+        if terminated():  # SIGTERM, taken as an exception where a command asked for it (cvis.termination)
+            return 143
     except CliError as exc:
         typer.echo(f"error: {exc}", err=True)
         return exc.exit_code
@@ -101,7 +104,9 @@ def run(typer_app: typer.Typer, argv: list[str] | None = None, prog_name: str | 
         typer.echo(f"error: {describe_validation_error(exc)}", err=True)
         return 2
     except typer.Exit as exc:
-        return int(exc.exit_code or 0)
+        return 143 if terminated() else int(exc.exit_code or 0)
+    except Terminated:
+        return 143
     except KeyboardInterrupt:
         return 130
     except Exception as exc:
@@ -115,7 +120,7 @@ def run(typer_app: typer.Typer, argv: list[str] | None = None, prog_name: str | 
             typer.echo(f"error: {_usage_error_text(exc, _command_path(typer_app, argv, prog_name))}", err=True)
             return 2 if exit_code == 2 else exit_code
         if type(exc).__name__ == "Abort":
-            return 130
+            return 143 if terminated() else 130
         raise
     return rc if isinstance(rc, int) else 0
 

@@ -40,6 +40,7 @@ from cvis.errors import CliError, check_output_dir
 from cvis.net import ZenohSettings, zenoh_config
 from cvis.pubsub import declare_publisher
 from cvis.scoring import AccuracyRow, RunScore
+from cvis.termination import sigterm_raises
 from protocol import keys
 from protocol.codec import decode_message, encode
 from protocol.detector import LoopActuation
@@ -325,6 +326,11 @@ def demo(
     """Run the main job on the bundled default data: the networked system with simulated cars, scored."""
     if out is not None:
         check_output_dir(out, "--out")  # now, not after the first stages
+    with sigterm_raises():  # a kill stops the router, the RSUs and the OBUs too (cvis.termination)
+        _demo(road_db_path, duration, out)
+
+
+def _demo(road_db_path: Path | None, duration: float | None, out: Path | None) -> None:
     path = road_db_path or default_db_path()
     db = load_road_db(path)
     index = RoadIndex.build(db)

@@ -10,7 +10,9 @@ import threading
 from collections.abc import Iterator
 from types import FrameType
 
-__all__ = ["Terminated", "sigterm_raises"]
+__all__ = ["Terminated", "sigterm_raises", "terminated"]
+
+_received: list[int] = []
 
 
 class Terminated(KeyboardInterrupt):
@@ -19,6 +21,7 @@ class Terminated(KeyboardInterrupt):
 
 def _raise(signum: int, _frame: FrameType | None) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: a second SIGTERM must not interrupt the cleanup
+    _received.append(signum)
     raise Terminated(f"terminated by {signal.Signals(signum).name}")
 
 
@@ -34,3 +37,9 @@ def sigterm_raises() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def terminated() -> bool:
+    """Whether :class:`Terminated` was raised in this process (the CLI then exits 143, however the command's
+    framework reported the interruption: typer turns it into exit code 130)."""
+    return bool(_received)

@@ -1,6 +1,6 @@
 """Commands that start processes, stopped by SIGTERM (``kill``, ``timeout``): ``cvis loadtest`` stops every process
-it started and removes its temporary directory, ``cvis eval paper`` ends its worker pool (before, they went on
-running, re-parented to init)."""
+it started, removes its temporary directory and exits 143; ``cvis eval paper`` ends its worker pool (before, both
+left them running, re-parented to init); ``cvis demo`` stops its daemons and summarises."""
 
 from __future__ import annotations
 
@@ -46,13 +46,50 @@ def test_sigterm_mid_run_stops_every_child_and_removes_the_work_dir() -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert rc != 0
+    assert rc == 143  # 128 + SIGTERM, after the cleanup
     _, alive = psutil.wait_procs(children, timeout=10.0)
     left = [(p.pid, " ".join(p.cmdline()[-4:])) for p in alive]
     for p in alive:  # never leave them behind, even when the test fails
         p.kill()
     assert left == []
     assert not work_dir.exists()
+
+
+@pytest.mark.slow
+def test_sigterm_mid_demo_stops_the_router_the_rsus_and_the_obus() -> None:
+    """In its live stage the demo takes SIGTERM as it takes Ctrl-C, by design: stop, summarise what came, go on
+    (exit 0); no daemon is left either way."""
+    proc = subprocess.Popen([sys.executable, "-m", "cvis", "demo"], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    children: list[psutil.Process] = []
+    out: list[str] = []
+    try:
+        assert proc.stdout is not None
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            out.append(line)
+            if not line or "3. The system" in line:
+                break
+        while time.monotonic() < deadline and len(children) < 7:  # the router, two RSUs, the OBUs
+            time.sleep(0.5)
+            children = psutil.Process(proc.pid).children(recursive=True)
+        assert len(children) >= 7, children
+        time.sleep(3.0)  # into the live table
+        proc.send_signal(signal.SIGTERM)
+        rest, _ = proc.communicate(timeout=90.0)
+        rc = proc.returncode
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert rc == 0, "".join(out) + rest
+    assert "stopped early: summarising what was received" in rest
+    _, alive = psutil.wait_procs(children, timeout=10.0)
+    left = [(p.pid, " ".join(p.cmdline()[-4:])) for p in alive]
+    for p in alive:
+        p.kill()
+    assert left == []
 
 
 @pytest.mark.slow
