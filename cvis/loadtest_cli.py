@@ -16,7 +16,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from cvis.errors import CliError, check_output_file
+from cvis.errors import CliError, check_output_dir, check_output_file
 from cvis.loadtest import (
     CAN_RATE_RANGE_HZ,
     LoadTestConfig,
@@ -211,6 +211,9 @@ def loadtest(
         sizes = parse_sizes(sweep) if sweep is not None else None
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    for option, path in (("--work-dir", work_dir), ("--plot", plot)):
+        if path is not None:
+            check_output_dir(path, option)  # now, not after the run
     tmp = None if work_dir is not None else tempfile.TemporaryDirectory(prefix="cvis-loadtest-")
     root = work_dir if work_dir is not None else Path(tmp.name if tmp is not None else ".")
     cfg = LoadTestConfig(vehicles=vehicles or 20, duration_s=duration, work_dir=root, road_db=road_db,
@@ -220,7 +223,8 @@ def loadtest(
                          can_bus=can_bus, worker_tick_s=worker_tick_ms / 1e3)
     try:
         with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
-                      TimeElapsedColumn(), console=console, transient=True) as bar:
+                      TimeElapsedColumn(), console=console, transient=True,
+                      disable=not console.is_terminal) as bar:  # no terminal: plain lines instead (below)
             task = bar.add_task("sim time", total=duration, info="starting")
 
             plain_every_s = max(10.0, duration / 10.0)  # no terminal (a log, CI): a line this often instead

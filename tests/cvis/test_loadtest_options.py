@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -101,7 +102,7 @@ def test_too_many_cars_for_the_duration_names_one_that_fits() -> None:
     proc = subprocess.run([sys.executable, "-m", "cvis", "loadtest", "--vehicles", "10", "--duration", "30"],
                           capture_output=True, text=True, cwd=REPO, timeout=120, check=False)
     assert proc.returncode == 2, proc.stderr
-    assert "error: scenario 'load': only 8 of 10 cars fit in 30 s (" in proc.stderr, proc.stderr
+    assert proc.stderr.startswith("error: scenario 'load': only 8 of 10 cars fit in 30 s ("), proc.stderr  # one line
     assert "give a duration of at least 31 s" in proc.stderr and "at most about" not in proc.stderr
 
 
@@ -111,3 +112,15 @@ def test_help_shows_the_default_number_of_vehicles() -> None:
     assert proc.returncode == 0, proc.stderr
     (line,) = [ln for ln in proc.stdout.splitlines() if "--vehicles" in ln and "simulated vehicles" in ln]
     assert "[default: 20]" in line, line
+
+
+@pytest.mark.parametrize("option", ["--plot", "--work-dir"])
+def test_an_output_directory_that_cannot_be_made_is_named_before_the_run(option: str) -> None:
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "cvis", "loadtest", "--vehicles", "5", "--duration", "30", option,
+                           "/proc/cvis-no-such-dir"], capture_output=True, text=True, cwd=REPO, timeout=120,
+                          check=False)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith(f"error: {option} /proc/cvis-no-such-dir: cannot create the directory"), proc.stderr
+    assert "simulated" not in proc.stdout + proc.stderr  # nothing ran (before, --plot failed after the whole run)
+    assert time.monotonic() - t0 < 60.0
