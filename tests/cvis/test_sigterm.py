@@ -17,6 +17,23 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 
 
+def _reap(proc: subprocess.Popen[str] | subprocess.Popen[bytes]) -> None:
+    """Kill ``proc`` if it still runs (a failed test must not leave it behind)."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
+def _left_running(children: list[psutil.Process]) -> list[tuple[int, str]]:
+    """The children still running 10 s on (pid, command tail); killed, so that none is left behind even when the
+    test fails."""
+    _, alive = psutil.wait_procs(children, timeout=10.0)
+    left = [(p.pid, " ".join(p.cmdline()[-4:])) for p in alive]
+    for p in alive:
+        p.kill()
+    return left
+
+
 @pytest.mark.slow
 def test_sigterm_mid_run_stops_every_child_and_removes_the_work_dir() -> None:
     proc = subprocess.Popen([sys.executable, "-m", "cvis", "loadtest", "--vehicles", "6", "--duration", "30"],
@@ -43,15 +60,9 @@ def test_sigterm_mid_run_stops_every_child_and_removes_the_work_dir() -> None:
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=60.0)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        _reap(proc)
     assert rc == 143  # 128 + SIGTERM, after the cleanup
-    _, alive = psutil.wait_procs(children, timeout=10.0)
-    left = [(p.pid, " ".join(p.cmdline()[-4:])) for p in alive]
-    for p in alive:  # never leave them behind, even when the test fails
-        p.kill()
-    assert left == []
+    assert _left_running(children) == []
     assert not work_dir.exists()
 
 
@@ -80,16 +91,10 @@ def test_sigterm_mid_demo_stops_the_router_the_rsus_and_the_obus() -> None:
         rest, _ = proc.communicate(timeout=90.0)
         rc = proc.returncode
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        _reap(proc)
     assert rc == 0, "".join(out) + rest
     assert "stopped early: summarising what was received" in rest
-    _, alive = psutil.wait_procs(children, timeout=10.0)
-    left = [(p.pid, " ".join(p.cmdline()[-4:])) for p in alive]
-    for p in alive:
-        p.kill()
-    assert left == []
+    assert _left_running(children) == []
 
 
 @pytest.mark.slow
@@ -107,12 +112,6 @@ def test_sigterm_ends_the_worker_pool_of_eval_paper() -> None:
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=60.0)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        _reap(proc)
     assert rc != 0
-    _, alive = psutil.wait_procs(children, timeout=10.0)
-    left = [(p.pid, " ".join(p.cmdline()[-4:])) for p in alive]
-    for p in alive:
-        p.kill()
-    assert left == []
+    assert _left_running(children) == []
