@@ -5,6 +5,7 @@ crossing after the step calibrates."""
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from pathlib import Path
 
@@ -120,43 +121,29 @@ def test_a_calibration_of_the_new_line_in_the_batch_of_the_step_waits_for_the_ne
     from obu.daemon_inbox import QueuedCalibration
     from obu.sample import FLAG_TIME_STEP
     from obu.tracker import Tracker, TrackerConfig
-    from tests.obu.test_tracker import (
-        FIXES,
-        INDEX,
-        LEARNED,
-        OWN,
-        PRECISE,
-        PROFILE,
-        SAMPLE_NS,
-        SPEED,
-        T0,
-        X0,
-        calibration,
-        cross_ns,
-        sample,
-    )
+    from tests.obu import test_tracker as drive  # the synthetic drive: its car, database and crossings
 
     hour = HOUR_S * 10**9
-    second = calibration("lp_e_drop_1", cross_ns(341.6) - hour, seq=1)  # the RSUs' clock: the new line's
+    second = drive.calibration("lp_e_drop_1", drive.cross_ns(341.6) - hour, seq=1)  # the RSUs' clock: the new line's
     settings = load_settings(None, {"vehicle_id": "veh1", "can": {"interface": "virtual", "channel": "tl_batch"}})
     index, profile = load_resources(settings)
     conf = zenoh_config(ZenohSettings(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{free_tcp_port()}"]))
     with zenoh.open(conf) as session:
         d = ObuDaemon(settings, session, index, profile, clock_ns=lambda: 0)
         hint = AssociationConfig(start_section_id="e_link", start_lane_id="e_link_1", acquire_window_s=0.5)
-        d.tracker = Tracker(INDEX, PROFILE, vehicle_id="veh1", params=LEARNED,
-                            config=TrackerConfig(fixes=FIXES, reckoner=PRECISE, association=hint))
+        d.tracker = Tracker(drive.INDEX, drive.PROFILE, vehicle_id="veh1", params=drive.LEARNED,
+                            config=TrackerConfig(fixes=drive.FIXES, reckoner=drive.PRECISE, association=hint))
         step_true = second.sent_at_ns + hour - 60_000_000  # 60 ms before the calibration arrives
-        due = [(OWN[0].sent_at_ns, QueuedCalibration(OWN[0], OWN[0].sent_at_ns)),
+        due = [(drive.OWN[0].sent_at_ns, QueuedCalibration(drive.OWN[0], drive.OWN[0].sent_at_ns)),
                (second.sent_at_ns + hour, QueuedCalibration(second, second.sent_at_ns))]
         items: list[MotionSample | QueuedCalibration] = []
-        for k in range(round((420 - X0) / SPEED * 1e9 / SAMPLE_NS) + 1):
-            tt = T0 + k * SAMPLE_NS
+        for k in range(round((420 - drive.X0) / drive.SPEED * 1e9 / drive.SAMPLE_NS) + 1):
+            tt = drive.T0 + k * drive.SAMPLE_NS
             while due and due[0][0] <= tt:
                 items.append(due.pop(0)[1])
-            s = sample(tt - hour if tt >= step_true else tt)
+            s = drive.sample(tt - hour if tt >= step_true else tt)
             if tt >= step_true and not any(isinstance(i, MotionSample) and i.flags for i in items):
-                s = MotionSample(**{**{f: getattr(s, f) for f in s.__slots__}, "flags": FLAG_TIME_STEP})
+                s = dataclasses.replace(s, flags=FLAG_TIME_STEP)
             items.append(s)
         ci = next(i for i, it in enumerate(items) if isinstance(it, QueuedCalibration) and it.msg is second)
         si = next(i for i, it in enumerate(items) if isinstance(it, MotionSample) and it.flags & FLAG_TIME_STEP)

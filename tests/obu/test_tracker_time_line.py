@@ -3,6 +3,8 @@ restarts from the pose, the next own crossing is accepted on the new line, and n
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from obu.association import AssociationConfig, Decision
@@ -47,7 +49,7 @@ def drive_with_step(tracker: Tracker, until_x_m: float, *, step: bool = True) ->
         t = t_true - (shift if k >= step_k else 0)
         s = sample(t)
         if k == step_k and step:
-            s = type(s)(**{**{f: getattr(s, f) for f in s.__slots__}, "flags": FLAG_TIME_STEP})
+            s = dataclasses.replace(s, flags=FLAG_TIME_STEP)
             tracker.restart_time_line(t)
         while msgs and msgs[0][0] <= t_true:
             tracker.on_calibration(msgs.pop(0)[1], t)  # received now, on the OBU's clock
