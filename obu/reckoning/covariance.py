@@ -40,10 +40,14 @@ _Q_FLAT = np.array([r * N_STATE + c for r, c in (
     (IK, IK), (IBG, IBG), (IW, IW))], dtype=np.intp)
 
 
+_EYE = np.eye(N_STATE)  # copied, not rebuilt: np.eye costs 5x a copy
+_ZEROS = np.zeros(N_STATE * N_STATE)
+
+
 def _jacobian(dx_m: float, dy_m: float, speed_scale: float, a_s: float, a_b: float, a_k: float, a_bg: float,
               lane_decay: float) -> FloatArray:
     """F of one block (identity but for the position/heading rows' sensitivities and the lane offset's decay)."""
-    f = np.eye(N_STATE)
+    f = _EYE.copy()
     px, py = -dy_m, dx_m  # perp(d): derivative of the end position w.r.t. the start heading
     inv_s = 1.0 / speed_scale
     f.flat[_F_FLAT] = (
@@ -91,9 +95,10 @@ def propagate_block(
     """Return F P F' + Q for one block (see the module docstring); ``q_params`` are the parameter variances added,
     ``lane_decay`` / ``lane_q`` the lane offset's Gauss-Markov decay factor and added variance over the block."""
     f = _jacobian(dx_m, dy_m, speed_scale, a_s, a_b, a_k, a_bg, lane_decay)
-    out: FloatArray = f @ p @ f.T
     qxx, qyy, qxy, qxh, qyh, qhh = _pose_noise(heading_mid_rad, var_along_m2, var_across_m2, var_heading_rad2, dist_m)
-    out.flat[_Q_FLAT] += (qxx, qyy, qxy, qxy, qxh, qxh, qyh, qyh, qhh, *q_params, lane_q)  # one addition each
+    q = _ZEROS.copy()
+    q.put(_Q_FLAT, (qxx, qyy, qxy, qxy, qxh, qxh, qyh, qyh, qhh, *q_params, lane_q))  # cheaper than a fancy +=
+    out: FloatArray = f @ p @ f.T + q.reshape(N_STATE, N_STATE)  # the other entries add 0.0: bit-identical
     return out
 
 
@@ -151,19 +156,6 @@ def kalman_update(
     p_new: FloatArray = i_kh @ p @ i_kh.T + k @ r @ k.T
     p_new = 0.5 * (p_new + p_new.T)
     return dx, p_new, mahalanobis
-
-
-def kalman_update_correlated(
-    p: FloatArray, h: FloatArray, var: float, innovation: float, m: FloatArray
-) -> tuple[FloatArray, FloatArray]:
-    """Scalar EKF update whose measurement noise (variance ``var``) is correlated with the state error: ``m`` =
-    cov(state error, measurement noise). S = h P h' + var + 2 h m, K = (P h' + m) / S, P+ = P - K S K'."""
-    ph = p @ h + m
-    s = float(h @ p @ h) + var + 2.0 * float(h @ m)
-    k = ph / s
-    p_new: FloatArray = p - np.outer(k, k) * s
-    p_new = 0.5 * (p_new + p_new.T)
-    return k * innovation, p_new
 
 
 def mahalanobis_only(p: FloatArray, h: FloatArray, r: FloatArray, innovation: FloatArray) -> float:

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -217,12 +218,9 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
             yb = (1.0 + tn * tn) / den * ds
             yk = dth_st * vt * vt / den
             ys = dth_st * (self._L - self._k * vt * vt) / (den * s)
-            w = self._w
-            dth = dth_g + w * (dth_st - dth_g)
-            self._ab -= w * yb
-            self._ak -= w * yk
-            self._as += w * ys
-            self._abg -= (1.0 - w) * dt
+            dth = dth_g + self._w * (dth_st - dth_g)
+            # the blend's sensitivities (w times these, and -(1 - w) dt on the bias) are summed in _block_motion:
+            # w is constant within a block
             self._gsum += gm * dt
             self._ysum += dth_st
             self._yb -= yb
@@ -264,12 +262,9 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
             self._bvh += self._qh_steer * abs(ds) * f
         elif mode == _MODE_GYRO:
             self._bvh += self._qh_gyro * dt * f
-        else:  # white parts of the blend: w^2 q_steer ds + (1 - w)^2 q_gyro dt; their sums for the correlation
-            w = self._w
-            qs, qg = self._qh_steer * abs(ds) * f, self._qh_gyro * dt * f
-            self._bvh += w * w * qs + (1.0 - w) * (1.0 - w) * qg
-            self._bqs += qs
-            self._bqg += qg
+        else:  # white parts of the blend, w^2 q_steer ds + (1 - w)^2 q_gyro dt: summed in _block_motion
+            self._bqs += self._qh_steer * abs(ds) * f
+            self._bqg += self._qh_gyro * dt * f
         if self._n >= self._block_n:
             self._flush()
 
@@ -313,18 +308,19 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
         d_eff = self._bdeff
         scale_eff = d_eff / abs(self._bds) if self._bds else 1.0
         var_along = cfg.along_noise_m2pm * d_eff + (cfg.speed_noise_mps * self._s) ** 2 * self._bdt2 * scale_eff
+        w = self._w  # the fused samples' sums (all 0.0 in the other modes: the sums below add 0.0 there)
         return {
             "dx_m": self._x - self._bx0,
             "dy_m": self._y - self._by0,
             "heading_mid_rad": 0.5 * (self._h + self._bh0),
             "speed_scale": self._s,
-            "a_s": self._as,
-            "a_b": self._ab,
-            "a_k": self._ak,
-            "a_bg": self._abg,
+            "a_s": self._as + w * self._ys,
+            "a_b": self._ab + w * self._yb,
+            "a_k": self._ak + w * self._yk,
+            "a_bg": self._abg - (1.0 - w) * self._bdtg,
             "var_along_m2": var_along,
             "var_across_m2": cfg.across_noise_m2pm * d_eff,
-            "var_heading_rad2": self._bvh,
+            "var_heading_rad2": self._bvh + w * w * self._bqs + (1.0 - w) * (1.0 - w) * self._bqg,
             "dist_m": self._bds,
             "lane_decay": lane_decay,
         }
@@ -344,7 +340,7 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
             self._reset_block()
         self._checkpoint()
 
-    def _apply_correction(self, dx: np.ndarray) -> None:
+    def _apply_correction(self, dx: Sequence[float] | np.ndarray) -> None:
         self._x += float(dx[cv.IX])
         self._y += float(dx[cv.IY])
         self._h += float(dx[cv.IH])

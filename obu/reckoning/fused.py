@@ -8,6 +8,7 @@ plus ``w`` times the steering's (see :mod:`obu.reckoning.ekf`).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -39,7 +40,7 @@ class FusedMixin:
     _w: float
 
     if TYPE_CHECKING:
-        def _apply_correction(self, dx: np.ndarray) -> None: ...
+        def _apply_correction(self, dx: Sequence[float] | np.ndarray) -> None: ...
 
     def _gyro_consistency_update(self) -> None:
         """Fused mode: the block-mean gyro minus steering-derived yaw rate measures the gyro bias (and b, K, s).
@@ -53,22 +54,27 @@ class FusedMixin:
         t = self._bdtg
         v = abs(self._bds) / self._bdt
         innovation = (self._gsum - self._ysum) / t - self._bg
-        h = np.zeros(cv.N_STATE)
-        h[cv.IBG] = 1.0
-        h[cv.IB] = self._yb / t
-        h[cv.IK] = self._yk / t
-        h[cv.IS] = self._ys / t
+        # h (nonzero on the parameters) and m (on the pose) have disjoint supports, so h m = 0, h P h' = h (P h' + m)
+        # and the update is S = h ph + var, dx = ph * innovation / S, P+ = P - ph ph' / S with ph = P h' + m; written
+        # with P's rows as floats (a fifth of the instructions of the dense numpy form, which the tests keep)
+        hs, hb, hk = self._ys / t, self._yb / t, self._yk / t
         qg, qs, w = self._bqg, self._bqs, self._w
         var = (qg + qs) / (t * t)
-        m = np.zeros(cv.N_STATE)
         m_h = -((1.0 - w) * qg - w * qs) / t
         hm = 0.5 * (self._h + self._bh0)
         lever = 0.5 * abs(self._bds)
-        m[cv.IH] = m_h
-        m[cv.IX] = -math.sin(hm) * lever * m_h
-        m[cv.IY] = math.cos(hm) * lever * m_h
-        dx, self._p = cv.kalman_update_correlated(self._p, h, var, innovation, m)
-        self._apply_correction(dx)
+        m = (-math.sin(hm) * lever * m_h, math.cos(hm) * lever * m_h, m_h)  # x, y, heading (IX, IY, IH)
+        rows = self._p.tolist()
+        ph = [r[cv.IS] * hs + r[cv.IB] * hb + r[cv.IK] * hk + r[cv.IBG] for r in rows]
+        ph[cv.IX] += m[0]
+        ph[cv.IY] += m[1]
+        ph[cv.IH] += m[2]
+        s = ph[cv.IS] * hs + ph[cv.IB] * hb + ph[cv.IK] * hk + ph[cv.IBG] + var
+        gain = innovation / s
+        b = np.array(ph) * (1.0 / math.sqrt(s))
+        p_new = self._p - np.outer(b, b)
+        self._p = 0.5 * (p_new + p_new.T)
+        self._apply_correction([x * gain for x in ph])
         self._update_blend_weight(qg, qs, v)
 
     def _update_blend_weight(self, qg: float, qs: float, v: float) -> None:
@@ -86,11 +92,10 @@ class FusedMixin:
             return
         n = max(1.0, self.config.fusion_horizon_m / dist)
         t = self._bdtg
-        ag = np.zeros(4)
-        ag[3] = -t  # parameter order IS, IB, IK, IBG
-        d = np.array([self._ys, self._yb, self._yk, 0.0]) - ag
-        pp = self._p[cv.PARAMS, cv.PARAMS]
-        pd = pp @ d
-        den = qg + qs + n * float(d @ pd)
+        # d = a_s - a_g with a_g = (0, 0, 0, -t) (parameter order IS, IB, IK, IBG); P's parameter block as floats
+        d = (self._ys, self._yb, self._yk, t)
+        pp = self._p[cv.PARAMS, cv.PARAMS].tolist()
+        pd = [r[0] * d[0] + r[1] * d[1] + r[2] * d[2] + r[3] * d[3] for r in pp]
+        den = qg + qs + n * (d[0] * pd[0] + d[1] * pd[1] + d[2] * pd[2] + d[3] * pd[3])
         if den > 0.0:
-            self._w = min(1.0, max(0.0, (qg - n * float(pd @ ag)) / den))
+            self._w = min(1.0, max(0.0, (qg + n * t * pd[3]) / den))  # d' P a_g = -t pd[3]

@@ -11,6 +11,7 @@ measurements re-applied at their times (:meth:`HistoryMixin._replay_after`).
 
 from __future__ import annotations
 
+import operator
 from collections import deque
 from typing import TYPE_CHECKING, Any
 
@@ -28,6 +29,7 @@ SNAP_FIELDS = (
     "_as", "_ab", "_ak", "_abg", "_bvh", "_bqs", "_bqg", "_w", "_gsum", "_ysum", "_ys", "_yb", "_yk", "_bdtg",
     "_last_fix_t_ns", "_have_inputs",
 )  # fmt: skip
+_GET_SNAP = operator.attrgetter(*SNAP_FIELDS)  # one C call for the whole tuple
 I_T_NS = SNAP_FIELDS.index("_t_ns")
 I_PV = SNAP_FIELDS.index("_pv")
 
@@ -67,7 +69,7 @@ class HistoryMixin:
         return len(self._hist)
 
     def _snapshot(self) -> Snapshot:
-        return (tuple(getattr(self, f) for f in SNAP_FIELDS), self._p.copy())
+        return (_GET_SNAP(self), self._p.copy())
 
     def _restore(self, snap: Snapshot) -> None:
         for f, val in zip(SNAP_FIELDS, snap[0], strict=True):

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -79,7 +80,7 @@ class PoseMixin:
         def _flush(self) -> None: ...
         def _reset_block(self) -> None: ...
         def _checkpoint(self) -> None: ...
-        def _apply_correction(self, dx: np.ndarray) -> None: ...
+        def _apply_correction(self, dx: Sequence[float] | np.ndarray) -> None: ...
 
     def set_pose(self, x_m: float, y_m: float, heading_rad: float, *, sigma_along_m: float, sigma_across_m: float,
                  sigma_heading_rad: float) -> None:
