@@ -100,6 +100,9 @@ def run(typer_app: typer.Typer, argv: list[str] | None = None, prog_name: str | 
     except CliError as exc:
         typer.echo(f"error: {exc}", err=True)
         return exc.exit_code
+    except ConnectionError as exc:  # the network cannot be joined or a port is taken: not bad input
+        typer.echo(f"error: {exc}", err=True)
+        return 1
     except (ValueError, OSError) as exc:
         typer.echo(f"error: {describe_validation_error(exc)}", err=True)
         return 2
@@ -164,8 +167,11 @@ def _similar(typed: str, name: str) -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Console-script entry point."""
-    _mount()
+    """Console-script entry point (mounting imports every command's module: a Ctrl-C then exits 130 too)."""
+    try:
+        _mount()
+    except KeyboardInterrupt:
+        return 130
     return run(app, argv, prog_name="cvis")
 
 

@@ -59,19 +59,37 @@ def _fmt(value: float | None, spec: str = ".1f") -> str:
     return "-" if value is None else format(value, spec)
 
 
-def positions_table(state: WatchState, now_ns: int) -> Table:
-    """One row per vehicle: its newest report."""
-    table = Table("vehicle", "status", "section", "lane", "s m", "to stop line m", "speed m/s", "1-sigma m (al/ac)",
-                  "lane conf", "last calibration", "age s", title="positions")
+#: Narrower terminals (an 80-column ``docker compose attach``) get the compact table.
+WIDE_TABLE_COLUMNS = 120
+
+
+def positions_table(state: WatchState, now_ns: int, width: int = WIDE_TABLE_COLUMNS) -> Table:
+    """One row per vehicle: its newest report; ``age`` is the time since the report's ``t_ns``, the flags follow
+    the status (``can_timeout``: the position is held, not reckoned; ``ambiguous_lane``, ...). Below
+    :data:`WIDE_TABLE_COLUMNS` columns the table keeps what tells who is where (status, lane, position along the
+    section, 1-sigma across, age) and the cells fold rather than being cut."""
+    wide = width >= WIDE_TABLE_COLUMNS
+    table = Table(title="positions")
+    headers = (["vehicle", "status", "section", "lane", "s m", "to stop line m", "speed m/s", "1-sigma m (al/ac)",
+                "lane conf", "last calibration", "age s"] if wide else
+               ["vehicle", "status", "lane", "s m", "to stop m", "σ across m", "age s"])
+    for header in headers:
+        table.add_column(header, overflow="fold")
     for vid in sorted(state.latest):
         r = state.latest[vid]
+        status = " ".join((r.status.value, *r.flags))
+        age = f"{(now_ns - r.t_ns) / 1e9:.1f}"
+        if not wide:
+            table.add_row(vid, status, r.lane_id or r.section_id or "-", _fmt(r.s_m), _fmt(r.distance_to_stop_line_m),
+                          _fmt(r.sigma_across_m, ".2f"), age)
+            continue
         prov = r.provenance
         cal = f"{prov.rsu_id}/{prov.loop_id}" if prov else "-"
         since = f"{_fmt(prov.distance_since_m)} m, {_fmt(prov.time_since_s)} s" if prov else "-"
         sig = f"{_fmt(r.sigma_along_m, '.2f')} / {_fmt(r.sigma_across_m, '.2f')}"
-        table.add_row(vid, r.status.value, r.section_id or "-", r.lane_id or "-", _fmt(r.s_m),
+        table.add_row(vid, status, r.section_id or "-", r.lane_id or "-", _fmt(r.s_m),
                       _fmt(r.distance_to_stop_line_m), _fmt(r.speed_mps), sig, _fmt(r.lane_confidence, ".2f"),
-                      f"{cal} ({since})", f"{(now_ns - r.t_ns) / 1e9:.1f}")
+                      f"{cal} ({since})", age)
     return table
 
 
@@ -171,8 +189,9 @@ def positions(
         selector = keys.position_vehicle_selector(vehicle)
     else:
         selector = keys.position_all_selector()
+    width = Console(stderr=True).width
     _run(selector, decode_position_report, connect, as_json, duration, count,
-         lambda st: positions_table(st, time.time_ns()), connect_timeout)
+         lambda st: positions_table(st, time.time_ns(), width), connect_timeout)
 
 
 @app.command("calibrations")

@@ -13,6 +13,7 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 
+from protocol.keys import OFF_MAP_SECTION
 from road_db.geometry import Polyline, polyline_length_m, segment_lengths_m, self_intersections
 from road_db.models import Connection, Intersection, Lane, RoadDatabase, Section
 
@@ -27,6 +28,7 @@ CONNECTION_GAP_M = 2.0
 
 CODES: dict[str, str] = {
     "duplicate-id": "two records of the same kind (or two lanes anywhere) share an ID",
+    "reserved-id": f"a section named {OFF_MAP_SECTION!r}: the key chunk of positions on no section",
     "dangling-id": "a reference to a section, lane, loop or RSU that does not exist",
     "degenerate-centreline": "a centreline whose points all coincide",
     "zero-length-segment": "two consecutive centreline points coincide",
@@ -51,8 +53,8 @@ CODES: dict[str, str] = {
 }
 
 #: Problems that make the database unusable for :class:`road_db.index.RoadIndex` (it refuses to build).
-STRUCTURAL_CODES = frozenset({"duplicate-id", "dangling-id", "degenerate-centreline", "loop-lane-not-on-section",
-                              "connection-lane-not-on-section"})
+STRUCTURAL_CODES = frozenset({"duplicate-id", "reserved-id", "dangling-id", "degenerate-centreline",
+                              "loop-lane-not-on-section", "connection-lane-not-on-section"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,6 +126,9 @@ def _lane_end_m(lane: Lane, length_m: float) -> float:
 def _check_section(sec: Section, path: str, ident: str) -> list[Problem]:
     out: list[Problem] = []
     where = f"{path} ({ident})"
+    if sec.id == OFF_MAP_SECTION:  # its vehicles' positions would read as off the map (protocol.keys)
+        out.append(Problem("reserved-id", where, f"section ID {OFF_MAP_SECTION!r} is reserved for positions on no "
+                           "section"))
     seg = segment_lengths_m(sec.centreline)
     length = float(seg.sum())
     if length <= MIN_SEGMENT_M:

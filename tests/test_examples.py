@@ -11,7 +11,7 @@ import zenoh
 
 from cvis.demo import router_process
 from cvis.net import ZenohSettings, zenoh_config
-from cvis.pubsub import declare_publisher
+from cvis.pubsub import declare_publisher, is_matching
 from protocol import keys
 from protocol.codec import encode
 from protocol.position import PositionReport, PositionStatus
@@ -32,19 +32,24 @@ def _report(vid: str, section: str, lane: str | None, s_m: float, status: Positi
 def test_lane_neighbours_lists_the_cars_of_its_section_per_lane() -> None:
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     cars = [("a", "e_link", "e_link_1", 100.0, PositionStatus.TRACKING),
-            ("b", "e_link", "e_link_1", 88.0, PositionStatus.DEGRADED),
+            ("b", "e_link", "e_link_1", 88.0, PositionStatus.DEGRADED),      # on the section, lane not lane-level
             ("c", "e_link", "e_link_2", 95.0, PositionStatus.TRACKING),
             ("d", "e_link", "e_link_0", 50.0, PositionStatus.LOST),        # no usable lane: left out
             ("e", "e_link", None, 0.0, PositionStatus.ACQUIRING),           # off the map: another key, left out
             ("f", "e_drop", "e_drop_1", 20.0, PositionStatus.TRACKING)]     # another section: not subscribed
     with router_process(endpoint):
         proc = subprocess.Popen([sys.executable, str(REPO / "examples" / "lane_neighbours.py"), "--connect",
-                                 endpoint, "--section", "e_link", "--duration", "3", "--every", "0.5"],
+                                 endpoint, "--section", "e_link", "--duration", "4", "--every", "0.5"],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
         try:
             conf = zenoh_config(ZenohSettings(mode="client", connect=[endpoint]))
             with zenoh.open(conf) as session:
                 pubs: dict[str, zenoh.Publisher] = {}
+                probe = declare_publisher(session, keys.position_key("e_link", "probe"), keys.POSITION_QOS)
+                deadline = time.monotonic() + 30.0
+                while not is_matching(probe):  # the example has subscribed (a second or more on a busy machine)
+                    assert time.monotonic() < deadline and proc.poll() is None, "the example never subscribed"
+                    time.sleep(0.05)
                 for seq in range(25):  # 2.5 s at 10 Hz, fresh t_ns each time
                     for vid, section, lane, s_m, status in cars:
                         r = _report(vid, section, lane, s_m, status, seq)
@@ -60,9 +65,19 @@ def test_lane_neighbours_lists_the_cars_of_its_section_per_lane() -> None:
     assert proc.returncode == 0, err
     lines = [line for line in out.splitlines() if line.startswith("e_link:")]
     assert lines, out
-    full = "e_link: e_link_1: a 176.6 m, b 188.6 m (gap 12.0 m); e_link_2: c 181.6 m"
+    full = "e_link: e_link_1: a 176.6 m; e_link_2: c 181.6 m; lane unknown: b 188.6 m"
     assert full in lines, out
     assert "f " not in out and " d " not in out and " e " not in out
+
+
+def test_lane_neighbours_without_a_router_says_so_after_its_connect_timeout() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"  # nothing listens there
+    out = subprocess.run([sys.executable, str(REPO / "examples" / "lane_neighbours.py"), "--connect", endpoint,
+                          "--connect-timeout", "1", "--duration", "1"], capture_output=True, text=True, timeout=60,
+                         cwd=REPO)
+    assert out.returncode == 1
+    assert f"error: cannot join the zenoh network ({endpoint}) within 1 s" in out.stderr
+    assert "Traceback" not in out.stderr
 
 
 def test_gitignore_covers_what_the_documented_commands_write() -> None:

@@ -72,6 +72,6 @@ def test_router_on_a_taken_port_is_a_clear_error() -> None:
     finally:
         first.send_signal(signal.SIGTERM)
         first.wait(timeout=10)
-    assert out.returncode == 2, out.stderr
+    assert out.returncode == 1, out.stderr  # not bad input (2): the environment
     assert f"error: cannot start the router on {endpoint}: " in out.stderr
     assert "Address already in use" in out.stderr and "Traceback" not in out.stderr

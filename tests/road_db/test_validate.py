@@ -44,6 +44,10 @@ def _dup_lane(d: Data) -> None:
     _section(d, "w_link")["lanes"][0]["id"] = "e_link_0"
 
 
+def _reserved_section_id(d: Data) -> None:
+    _section(d, "s1_in")["id"] = "~"  # the off-map key chunk (its loops and connections dangle too)
+
+
 def _dangling_rsu(d: Data) -> None:
     _loop(d, "lp_e_link_1")["rsu_id"] = "rsu_nowhere"
 
@@ -143,6 +147,7 @@ def _signal_window(d: Data) -> None:
 CASES: dict[str, tuple[Callable[[Data], None], str]] = {
     # code: (breakage, expected start of `where`)
     "duplicate-id": (_dup_loop, "loops[20] (lp_e_link_0)"),
+    "reserved-id": (_reserved_section_id, "sections[10] (~)"),
     "dangling-id": (_dangling_rsu, "loops[1] (lp_e_link_1)"),
     "degenerate-centreline": (_degenerate, "sections[10] (s1_in)"),
     "zero-length-segment": (_zero_segment, "sections[3] (e_curve).centreline[10]"),
