@@ -48,7 +48,7 @@ from typing import Any
 
 import cantools
 
-from obu.can.fastdecode import UnsupportedSignal, extraction_source
+from obu.can.fastdecode import UnsupportedSignal, extraction_source, finite_sum, motion_sample_twin
 from obu.profile import (
     SAMPLE_FIELDS,
     SPEED_SOURCE_FIELDS,
@@ -84,6 +84,9 @@ _INF = math.inf
 _SAMPLE_ATTRS = tuple(f.name for f in dataclasses.fields(MotionSample))
 
 
+_TWIN = motion_sample_twin(_SAMPLE_ATTRS)
+
+
 @dataclass(frozen=True, slots=True)
 class _SourcePlan:
     field: str  # SignalMap field name
@@ -95,6 +98,7 @@ class _SourcePlan:
     dbc_ranges: tuple[tuple[str, float, float], ...]
     faults: tuple[str, ...]
     road_wheel: bool
+    finite: bool = False  # the summed value cannot be inf or NaN (integer signals of bounded scale and offset)
 
 
 @dataclass(frozen=True, slots=True)
@@ -211,6 +215,7 @@ class FrameDecoder:
                     dbc_ranges=tuple(dbc_ranges),
                     faults=tuple(src.fault_signals),
                     road_wheel=fname == "road_wheel_angle",
+                    finite=finite_sum(message, src.signals),
                 )
             )
             wanted += [*src.signals, *src.fault_signals]
@@ -240,13 +245,15 @@ class FrameDecoder:
         env: dict[str, Any] = {}
         if fast:
             try:
-                extraction, env = extraction_source(message, plan.wanted, [var[s] for s in plan.wanted])
+                extraction, env = extraction_source(message, plan.wanted, [var[s] for s in plan.wanted],
+                                                    signed_zero=False)  # the handler's uses ignore a zero's sign
             except UnsupportedSignal:
                 extraction = None
         if extraction is None:
             env = {"_cantools_decode": message.decode, "_names": plan.wanted}
         env.update(
             counters=self.counters, held=self._held, isfinite=math.isfinite, MotionSample=MotionSample,
+            _new=object.__new__, SampleTwin=_TWIN,
             sample_clock=self._clock, time_line=self._time_line,
             road_to_steering=steering_wheel_from_road_wheel, geometry=self.profile.geometry,
         )
@@ -403,9 +410,10 @@ def _handler_source(
         emit("out_of_range = False")
     for k, src in enumerate(plan.sources):
         emit(f"total = 0.0 + {' + '.join(var[s] for s in src.signals)}")
-        emit("if not isfinite(total):")
-        emit("counters['decode_errors'] += 1", 3)
-        emit("return None", 3)
+        if not src.finite:
+            emit("if not isfinite(total):")
+            emit("counters['decode_errors'] += 1", 3)
+            emit("return None", 3)
         checks = []
         if src.lo != -_INF or src.hi != _INF:
             checks.append(f"not {const(f'lo{k}', src.lo)} <= total <= {const(f'hi{k}', src.hi)}")
@@ -492,7 +500,10 @@ def _handler_source(
         unknown = set(fields) - set(_SAMPLE_ATTRS)
         if unknown:  # unreachable: SAMPLE_FIELDS names MotionSample attributes
             raise ProfileError(f"message {plan.name}: no MotionSample field {sorted(unknown)}")
-        # positional, in the dataclass's order (faster than keywords); None for a field without a source
-        emit(f"return MotionSample({', '.join(fields.get(a, 'None') for a in _SAMPLE_ATTRS)})")
+        emit("sample = _new(SampleTwin)")
+        for a in _SAMPLE_ATTRS:
+            emit(f"sample.{a} = {fields.get(a, 'None')}")
+        emit("sample.__class__ = MotionSample")
+        emit("return sample")
     out += ["", "    return handler", ""]
     return "\n".join(out)

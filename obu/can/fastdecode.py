@@ -16,6 +16,8 @@ import struct
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from obu.sample import MotionSample
+
 Decoder = Callable[[bytes | bytearray], dict[str, float]]
 
 
@@ -64,7 +66,8 @@ def _signal_step(sig: Any, length_bytes: int) -> tuple[str, bool, int, int, int,
 
 
 def extraction_source(
-    message: Any, signal_names: Sequence[str], var_names: Sequence[str], *, data: str = "data", prefix: str = "_fd"
+    message: Any, signal_names: Sequence[str], var_names: Sequence[str], *, data: str = "data", prefix: str = "_fd",
+    signed_zero: bool = True,
 ) -> tuple[list[str], dict[str, Any]]:
     """Python statements that set each ``var_names[i]`` to the scaled value of signal ``signal_names[i]`` of the
     payload held in the variable ``data``, and the constants they read (names starting with ``prefix``).
@@ -73,6 +76,10 @@ def extraction_source(
     Python numbers: an integer scale and offset give an integer); they use the local names ``_vb``, ``_vl`` and
     ``_r``. The payload must be exactly ``message.length`` bytes. Raises UnsupportedSignal for multiplexed messages
     and unusual float sizes, and KeyError for an unknown signal name.
+
+    ``signed_zero=False``: an offset of 0 is not added, nor an integer scale of 1 multiplied (the same values, but a
+    zero may come out as -0.0 where cantools gives 0.0): for a caller that only adds the values to 0.0, compares
+    them, tests their truth or takes their ``int``, for which -0.0 is 0.0.
     """
     if message.is_multiplexed():
         raise UnsupportedSignal(f"message {message.name} is multiplexed")
@@ -95,13 +102,16 @@ def extraction_source(
             value = f"{unpack}({raw}.to_bytes({float_bits // 8}, 'big'))[0]"
             lines.append(f"{var} = {value} * {scale_name} + {offset_name}")
             continue
+        scaled = f" * {scale_name} + {offset_name}"
+        if not signed_zero and type(offset) in (int, float) and offset == 0:
+            scaled = "" if type(scale) is int and scale == 1 else f" * {scale_name}"
         if signed:
             lines.append(f"_r = {raw}")
             lines.append(f"if _r & {sign_bit}:")
             lines.append(f"    _r -= {mask + 1}")
-            lines.append(f"{var} = _r * {scale_name} + {offset_name}")
+            lines.append(f"{var} = _r{scaled}")
         else:
-            lines.append(f"{var} = {raw} * {scale_name} + {offset_name}")
+            lines.append(f"{var} = {raw}{scaled}")
     return lines, env
 
 
@@ -124,3 +134,33 @@ def compile_decoder(message: Any, signal_names: Sequence[str] | None = None) -> 
     exec(compile(src, f"<fastdecode {message.name}>", "exec"), env)  # source built from numbers and our own names only
     decode: Decoder = env["decode"]
     return decode
+
+
+def finite_sum(message: Any, signal_names: Sequence[str]) -> bool:
+    """Whether the sum of these signals' scaled values is finite for every payload: integer (not IEEE float)
+    signals whose scale and offset are plain finite numbers, the largest sum far below the float range."""
+    bound = 0.0
+    for name in signal_names:
+        sig = message.get_signal_by_name(name)
+        scale, offset = sig.conversion.scale, sig.conversion.offset
+        if sig.is_float or type(scale) not in (int, float) or type(offset) not in (int, float) or sig.length > 64:
+            return False
+        bound += 2.0 ** sig.length * abs(scale) + abs(offset)
+    return bound < 1e300
+
+
+def motion_sample_twin(fields: tuple[str, ...]) -> type | None:
+    """A plain class with :class:`obu.sample.MotionSample`'s slots, or None when one cannot stand in for it:
+    :class:`obu.can.decoder.FrameDecoder`'s handlers set a twin's slots and then make it a MotionSample
+    (``__class__``), where the frozen dataclass's ``__init__`` sets each field through ``object.__setattr__`` (five
+    times the cost of the whole rest of a sample). Only for a MotionSample whose ``__init__`` does nothing but set
+    its ``fields`` (no ``__post_init__``, its slots its fields, in their order)."""
+    if hasattr(MotionSample, "__post_init__") or tuple(MotionSample.__slots__) != fields:
+        return None
+    twin = type("_MotionSampleTwin", (), {"__slots__": fields})
+    try:
+        probe: Any = object.__new__(twin)
+        probe.__class__ = MotionSample
+    except TypeError:  # an incompatible layout
+        return None
+    return twin

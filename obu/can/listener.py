@@ -73,7 +73,10 @@ class SampleListener(can.Listener):
                 return
             self.frames += 1
             self._error_streak = 0
-            sample = self.decoder.feed(msg.arbitration_id, msg.data, self.time_ns(msg))
+            time_ns = self.time_ns
+            # message_t_ns written out (the default: a call less a frame)
+            t_ns = round(msg.timestamp * 1e9) if time_ns is message_t_ns else time_ns(msg)
+            sample = self.decoder.feed(msg.arbitration_id, msg.data, t_ns)
         except Exception as exc:
             self.decoder_errors += 1
             self._record("decoding frame 0x%X failed", exc, self.decoder_errors, msg.arbitration_id)

@@ -52,6 +52,30 @@ logger = logging.getLogger(__name__)
 _FULL_STD = 0x7FF
 
 
+_new = object.__new__
+
+
+def _frame(timestamp: float, arbitration_id: int, is_extended_id: bool, channel: str, payload: bytes,
+           is_rx: bool) -> _Frame:
+    """A classic data frame: what ``_Frame(timestamp, arbitration_id, is_extended_id, False, False, channel,
+    len(payload), bytearray(payload), False, is_rx)`` makes, its slots set directly (half the cost: no argument
+    binding, no checks in ``Message.__init__``). :meth:`ReplayBus.recv` has these lines written out."""
+    msg: _Frame = _new(_Frame)
+    msg.timestamp = timestamp
+    msg.arbitration_id = arbitration_id
+    msg.is_extended_id = is_extended_id
+    msg.is_remote_frame = False
+    msg.is_error_frame = False
+    msg.channel = channel
+    msg.is_fd = False
+    msg.is_rx = is_rx
+    msg.bitrate_switch = False
+    msg.error_state_indicator = False
+    msg.data = bytearray(payload)
+    msg.dlc = len(payload)
+    return msg
+
+
 class _Finished(Exception):
     """Raised out of ``_recv_internal`` when the replay ends while a ``recv`` waits (caught by :meth:`recv`)."""
 
@@ -144,12 +168,48 @@ class ReplayBus(can.BusABC):
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """python-can's ``recv``: the next frame due within ``timeout`` (None: wait for one), filtered; a finished
         replay returns None at once. (``BusABC.recv``'s loop is not needed: :meth:`_recv_internal` waits and
-        filters itself, and going through it cost a microsecond a frame.)"""
+        filters itself, and going through it cost a microsecond a frame.)
+
+        The path of a frame that is due with no software filter is :meth:`_pop_due`, :meth:`_build` and
+        :meth:`_take` written out in one function (the same steps in the same order): the calls and the tuple
+        between them were a third of a frame's cost."""
         table = self._table
         if table is not None and self._filters is None:  # the fast path: a frame is due, no software filter
-            due = self._pop_due(table)
-            if not isinstance(due, float):
-                return self._take(due[1], due[0], due[2])
+            i = self._i
+            t_ns = table.t_ns[i] + self.offset_ns
+            now = self._clock_ns() if self.realtime else None
+            if now is None or t_ns <= now:
+                self._i = i + 1
+                special = table.special
+                if special and i in special:
+                    msg = special[i]
+                    msg.timestamp = t_ns / 1e9
+                    msg.channel = self._channel
+                else:  # _build's frame, its slots set directly (Message.__init__ sets the same ones, no check)
+                    fl = table.flags[i]
+                    payload = table.data[i]
+                    msg = _new(_Frame)
+                    msg.timestamp = t_ns / 1e9
+                    msg.arbitration_id = table.ids[i]
+                    msg.is_extended_id = fl & 1 != 0
+                    msg.is_remote_frame = False
+                    msg.is_error_frame = False
+                    msg.channel = self._channel
+                    msg.is_fd = False
+                    msg.is_rx = fl & 2 != 0
+                    msg.bitrate_switch = False
+                    msg.error_state_indicator = False
+                    msg.data = bytearray(payload)
+                    msg.dlc = len(payload)
+                if i + 1 == len(table.t_ns):
+                    self._end(table)
+                c = self.counters
+                if now is not None and now - t_ns > self._late_after_ns:
+                    c["feed_late_frames"] += 1
+                    if (now - t_ns) // 1000 > c["feed_late_max_us"]:
+                        c["feed_late_max_us"] = (now - t_ns) // 1000
+                c["feed_frames_sent"] += 1
+                return msg
             if timeout == 0.0:
                 return None
         if self._done:
@@ -227,11 +287,7 @@ class ReplayBus(can.BusABC):
             special.channel = self._channel
             return special
         fl = table.flags[i]
-        payload = table.data[i]
-        # positional (timestamp, arbitration_id, is_extended_id, is_remote_frame, is_error_frame, channel, dlc, data,
-        # is_fd, is_rx): half the cost of the keyword call
-        return _Frame(t_ns / 1e9, table.ids[i], bool(fl & 1), False, False, self._channel, len(payload),
-                      bytearray(payload), False, bool(fl & 2))
+        return _frame(t_ns / 1e9, table.ids[i], fl & 1 != 0, self._channel, table.data[i], fl & 2 != 0)
 
     def _end(self, table: FrameTable) -> None:
         """The table's last frame was taken: a broken log fails here (as far as it could be read), else done."""
