@@ -94,13 +94,14 @@ class _Track:
     t_ns: int | None = None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: a frozen dataclass's __init__ costs a call per field (one per report)
 class _OnSection:
     section_id: str
     s_m: float
     offset_m: float
     heading_rad: float  # the road's heading at s_m
     lanes: LaneSet  # at s_m clamped to the section
+    line: Polyline  # the section's reference line
 
 
 @dataclass(frozen=True, slots=True)
@@ -126,6 +127,14 @@ class MapMatcher:
         self._off_at: tuple[float, float, float] | None = None
         self._lane_sets: dict[int, LaneSet] = {}  # id(lanes tuple) -> its LaneSet (which holds the tuple)
         self._all_lanes: dict[str, tuple[Lane, ...]] = {}  # section id -> its lanes, database order
+        self._lines: dict[str, Polyline] = {}  # section id -> its reference line (RoadIndex.polyline)
+        self._stops: dict[str, float | None] = {}  # section id -> its stop line's s, if any
+        # sections whose lanes all span the whole section: the same lanes at every s in [0, length] (lane_set_at)
+        self._uniform = frozenset(
+            sid for sid in index.section_ids
+            if all(la.start_s_m <= 0.0 and (la.end_s_m is None or la.end_s_m >= index.section_length_m(sid))
+                   for la in index.section(sid).lanes))
+        self._whole_lanes: dict[str, LaneSet] = {}  # uniform section id -> its LaneSet
         pad = self.config.max_connection_offset_m
         for inter in index.db.intersections:
             for conn in inter.connections:
@@ -198,16 +207,22 @@ class MapMatcher:
     def _section_fit_s(self, section_id: str, x_m: float, y_m: float, heading_rad: float,
                        s_guess: float) -> tuple[float, _OnSection | None]:
         """:meth:`_section_fit` with the projection's ``s`` (also when it does not fit)."""
-        line = self.index.polyline(section_id)
+        line = self._lines.get(section_id)
+        if line is None:
+            line = self._lines[section_id] = self.index.polyline(section_id)
         s_m, offset_m, road_h = refine(line, x_m, y_m, s_guess)
         cfg = self.config
         if not (-cfg.section_margin_m <= s_m <= line.length_m + cfg.section_margin_m):
             return s_m, None
         if math.cos(heading_rad - road_h) <= 0.0:
             return s_m, None
-        lanes = self._lanes(section_id, min(max(s_m, 0.0), line.length_m))
+        lanes = self._whole_lanes.get(section_id)
+        if lanes is None:
+            lanes = self._lanes(section_id, min(max(s_m, 0.0), line.length_m))
+            if section_id in self._uniform:
+                self._whole_lanes[section_id] = lanes
         if lanes.fit_lo_m <= offset_m <= lanes.fit_hi_m:
-            return s_m, _OnSection(section_id, s_m, offset_m, road_h, lanes)
+            return s_m, _OnSection(section_id, s_m, offset_m, road_h, lanes, line)
         return s_m, None
 
     def _locate(self, x_m: float, y_m: float, heading_rad: float) -> _Found:
@@ -344,20 +359,21 @@ class MapMatcher:
                     cov_xy: tuple[float, float, float]) -> MatchResult:
         index, cfg = self.index, self.config
         section_id, s_m, offset_m, ls = found.section_id, found.s_m, found.offset_m, found.lanes
-        length = index.section_length_m(section_id)
+        length = found.line.length_m
         s_c = min(max(s_m, 0.0), length)
-        road_h = found.heading_rad if s_c == s_m else index.polyline(section_id).heading_at(s_c)
+        road_h = found.heading_rad if s_c == s_m else found.line.heading_at(s_c)
         sigma = max(sigma_across_m(cov_xy, road_h), cfg.min_sigma_across_m)
-        lanes, bands, ids = ls.lanes, ls.bands, ls.ids
+        bands, ids = ls.bands, ls.ids
         honest = dict(zip(ids, band_masses(ls, offset_m, sigma), strict=True))
         sig_ev = min(sigma, cfg.evidence_sigma_cap_m)
         evidence = honest if sig_ev == sigma else dict(zip(ids, band_masses(ls, offset_m, sig_ev), strict=True))
         in_lane = sum(honest.values())
         prior = self._prior_for(section_id, ls, dt_s)
-        w = self._weight(dt_s, prior is not None)
+        w = 1.0 if dt_s is None or prior is None else min(1.0, dt_s / cfg.evidence_corr_s)  # _weight
         post = normalised({k: (1.0 if prior is None else prior[k]) * max(e, _EPS) ** w for k, e in evidence.items()})
-        prev = self._track.reported_lane if self._track.section_id == section_id and self._track.conn is None else None
-        if prev is None and prior is not None and self._track.conn is not None:
+        tr = self._track
+        prev = tr.reported_lane if tr.section_id == section_id and tr.conn is None else None
+        if prev is None and prior is not None and tr.conn is not None:
             prev = max(prior, key=prior.__getitem__)
         best = max(post, key=post.__getitem__)
         lane_id = containing_lane(bands, offset_m)
@@ -370,7 +386,11 @@ class MapMatcher:
             confidence = min(post[lane_id], max(honest[lane_id], _EPS)) if sig_ev < sigma else post[lane_id]
         else:
             confidence = honest[lane_id]
-        self._track = _Track(section_id=section_id, s_m=s_m, belief=post, reported_lane=lane_id, t_ns=t_ns)
+        self._track = _Track(section_id, s_m, None, 0.0, {}, post, lane_id, t_ns)
+        stops = self._stops  # RoadIndex.distance_to_stop_line_m, the stop line cached
+        if section_id not in stops:
+            stops[section_id] = index.section(section_id).stop_line_s_m
+        stop = stops[section_id]
         return MatchResult(
             t_ns=t_ns,
             section_id=section_id,
@@ -379,9 +399,9 @@ class MapMatcher:
             lane_id=lane_id,
             lateral_offset_m=offset_m - lane.centre_offset_m,
             lane_confidence=confidence,
-            lane_probabilities=tuple((la.id, post[la.id]) for la in lanes),
+            lane_probabilities=tuple(zip(ids, map(post.__getitem__, ids), strict=True)),
             in_lane_probability=min(in_lane, 1.0),
-            distance_to_stop_line_m=index.distance_to_stop_line_m(section_id, s_m),
+            distance_to_stop_line_m=None if stop is None else stop - s_m,
             road_heading_rad=road_h,
             sigma_across_m=sigma,
         )

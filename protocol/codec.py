@@ -42,8 +42,10 @@ _MESSAGE_ADAPTER: TypeAdapter[Message] = TypeAdapter(Message)
 
 
 def encode(msg: Envelope) -> bytes:
-    """The wire bytes of ``msg``: its JSON (``model_dump_json``, ``null`` for unavailable values), UTF-8."""
-    return msg.model_dump_json().encode("utf-8")
+    """The wire bytes of ``msg``: its JSON (``model_dump_json``, ``null`` for unavailable values), UTF-8.
+
+    The model's serializer writes those UTF-8 bytes itself (``model_dump_json`` is them decoded to ``str``)."""
+    return msg.__pydantic_serializer__.to_json(msg)
 
 
 def _text(subject: str, data: bytes | bytearray | memoryview) -> str:

@@ -240,13 +240,18 @@ class Polyline:
         residual ``(p - P(s)) · t(θ(s))`` and ``θ(s)`` (wrapped, as :meth:`heading_at`) at the refined ``s_m``.
 
         The loop is :meth:`point_at`, :meth:`_heading_unwrapped` and :meth:`curvature_at` written out (the same
-        operations, sharing the searches)."""
+        operations, sharing the searches), and so is the final evaluation (with :func:`_wrap`)."""
         s_list, xy, u, n_last = self._s_list, self._xy_list, self._u_list, self._n_seg - 1
         mids, thl, kap = self._s_mid_list, self._theta_list, self._kappa_list
         m0, m1 = mids[0], mids[-1]
         off = 0.0
+        # min/max written as comparisons (the same values, NaN included: max(d, 0.1) keeps a NaN d)
         for _ in range(_NEWTON_STEPS):
-            i = min(max(bisect_right(s_list, s_m) - 1, 0), n_last)
+            i = bisect_right(s_list, s_m) - 1
+            if i < 0:
+                i = 0
+            elif i > n_last:
+                i = n_last
             x0, y0 = xy[i]
             ux, uy = u[i]
             ds = s_m - s_list[i]
@@ -265,18 +270,32 @@ class Polyline:
             rx, ry = x_m - px, y_m - py
             along = rx * c + ry * sn
             off = -rx * sn + ry * c
-            denom = max(1.0 - kappa * off, 0.1)
+            denom = 1.0 - kappa * off
+            if denom < 0.1:
+                denom = 0.1
             s_m += along / denom
             if abs(along) < 1e-7:
                 break
-        i = min(max(bisect_right(s_list, s_m) - 1, 0), n_last)
+        i = bisect_right(s_list, s_m) - 1
+        if i < 0:
+            i = 0
+        elif i > n_last:
+            i = n_last
         x0, y0 = xy[i]
         ux, uy = u[i]
         ds = s_m - s_list[i]
         px, py = x0 + ds * ux, y0 + ds * uy
-        th = self._heading_unwrapped(s_m)
+        # _heading_unwrapped and _wrap written out
+        if s_m <= m0:
+            th = thl[0]
+        elif s_m >= m1:
+            th = thl[-1]
+        else:
+            j = bisect_right(mids, s_m) - 1
+            f = (s_m - mids[j]) / (mids[j + 1] - mids[j])
+            th = thl[j] + f * (thl[j + 1] - thl[j])
         off = -(x_m - px) * math.sin(th) + (y_m - py) * math.cos(th)
-        th_w = _wrap(th)
+        th_w = (th + math.pi) % (2.0 * math.pi) - math.pi
         along = (x_m - px) * math.cos(th_w) + (y_m - py) * math.sin(th_w)
         return s_m, off, along, th_w
 

@@ -110,6 +110,13 @@ def test_decode_message_picks_the_class_by_type(msg: Envelope) -> None:
     assert decoded == msg
 
 
+@FAST
+@given(messages)
+def test_encode_is_the_models_json(msg: Envelope) -> None:
+    """encode takes the serializer's UTF-8 bytes directly: the same as model_dump_json, encoded."""
+    assert encode(msg) == msg.model_dump_json().encode("utf-8")
+
+
 def test_wire_bytes_are_stable() -> None:
     """The exact wire form of a calibration (a change here breaks deployed receivers: bump the schema)."""
     assert encode(calibration_example()) == (
