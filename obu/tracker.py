@@ -33,11 +33,17 @@ Status rules (:class:`TrackerConfig` holds the thresholds)
 ----------------------------------------------------------
 * ``acquiring`` until the first accepted crossing (no map position: the reckoned pose is in an odometry frame);
 * ``lost`` when no sample came for more than ``lost_after_s``, or the position is off the map, or the 1-sigma
-  across the road exceeds ``lost_sigma_across_m`` or along it ``lost_sigma_along_m``;
+  across the road exceeds ``lost_sigma_across_m`` or along it ``lost_sigma_along_m``: the report then claims no map
+  position (section, lane, ``s``, stop line, lateral offset and lane confidence null: it goes out on the off-map
+  key), only the reckoned ``x``/``y`` with their sigmas;
 * ``degraded`` when the 1-sigma across the road is ``tracking_sigma_across_m`` or more (no longer lane-level), or
   inputs are stale (no sample for more than ``stale_after_s``, or the last sample flagged a stale steering angle or
   a gap);
 * ``tracking`` otherwise.
+
+With no sample for more than ``stale_after_s`` the position is held (not extrapolated further) and the motion is
+unknown: ``speed_mps`` and ``yaw_rate_rps`` are null (flag ``can_timeout``); ``provenance.time_since_s`` counts to
+the report's time.
 """
 
 from __future__ import annotations
@@ -52,7 +58,7 @@ from obu.association import AssociationConfig, Decision
 from obu.association_queue import AppliedFix, AssociationQueue, CalibrationOutcome, extrapolate
 from obu.fixes import FixConfig
 from obu.map_aiding import MapAidConfig, MapAider
-from obu.matching import MapMatcher, MatchConfig, MatchResult, front_bumper_cov, sigma_across_m, sigma_along_m
+from obu.matching import MapMatcher, MatchConfig, front_bumper_cov, sigma_across_m, sigma_along_m
 from obu.profile import VehicleProfile
 from obu.reckoning.ekf import Reckoner
 from obu.reckoning.paper import PaperReckoner
@@ -340,34 +346,40 @@ class Tracker:
             seq = self._seq
         self._seq += 1
         self.counters["reports"] += 1
-        base = {"sender_id": self.vehicle_id, "seq": seq, "sent_at_ns": t_ns, "vehicle_id": self.vehicle_id,
-                "t_ns": t_ns}
+        vid = self.vehicle_id
         st = self._reckoner.state()
         since_s = math.inf if self._last_sample_ns is None else (t_ns - self._last_sample_ns) * 1e-9
         if since_s > cfg.stale_after_s:
             flags.add(PositionFlag.CAN_TIMEOUT.value)
         if self._last_flags & FLAG_STALE_STEERING:
-            flags.add("stale_steering")
+            flags.add(PositionFlag.STALE_STEERING.value)
         if self._last_flags & FLAG_GAP:
-            flags.add("gap")
+            flags.add(PositionFlag.GAP.value)
         if st is None:
-            return PositionReport(status=PositionStatus.ACQUIRING, flags=tuple(flags), **base)
+            return PositionReport(sender_id=vid, seq=seq, sent_at_ns=t_ns, vehicle_id=vid, t_ns=t_ns,
+                                   status=PositionStatus.ACQUIRING, flags=tuple(flags))
         dt_s = (t_ns - st.t_ns) * 1e-9
         st = extrapolate(st, min(max(dt_s, 0.0), cfg.stale_after_s))
-        speed = abs(st.speed_mps)
-        motion = {"speed_mps": min(speed, 200.0), "yaw_rate_rps": min(max(st.yaw_rate_rps, -100.0), 100.0)}
-        if st.speed_mps < 0.0:
-            flags.add("reversing")
+        speed: float | None = None
+        yaw_rate: float | None = None
+        if since_s <= cfg.stale_after_s:  # else the motion is not known (the position is held where it was)
+            speed = min(abs(st.speed_mps), 200.0)
+            yaw_rate = min(max(st.yaw_rate_rps, -100.0), 100.0)
+            if st.speed_mps < 0.0:
+                flags.add(PositionFlag.REVERSING.value)
         if not self._calibrated:
-            return PositionReport(status=PositionStatus.ACQUIRING, flags=tuple(flags), **base, **motion)
-        m = self._matcher.match(st, self.geometry)
-        return self._positioned(st, m, since_s, flags, base, motion)
+            return PositionReport(sender_id=vid, seq=seq, sent_at_ns=t_ns, vehicle_id=vid, t_ns=t_ns,
+                                   status=PositionStatus.ACQUIRING, speed_mps=speed, yaw_rate_rps=yaw_rate,
+                                   flags=tuple(flags))
+        return self._positioned(st, t_ns, seq, since_s, flags, speed, yaw_rate)
 
-    def _positioned(self, st: ReckonedState, m: MatchResult, since_s: float, flags: set[str],
-                    base: dict[str, object], motion: dict[str, float]) -> PositionReport:
+    def _positioned(self, st: ReckonedState, t_ns: int, seq: int, since_s: float, flags: set[str],
+                    speed: float | None, yaw_rate: float | None) -> PositionReport:
         cfg = self.config
+        # the front bumper and its covariance once, for the match (MapMatcher.match computes them so) and the report
         x_m, y_m = st.front_bumper_xy(self.geometry)
         cov = front_bumper_cov(st, self.geometry)
+        m = self._matcher.match_point(st.t_ns, x_m, y_m, st.heading_rad, cov)
         road_h = m.road_heading_rad if m.road_heading_rad is not None else st.heading_rad
         sig_along, sig_across = sigma_along_m(cov, road_h), sigma_across_m(cov, road_h)
         stale = since_s > cfg.stale_after_s or bool(self._last_flags & (FLAG_STALE_STEERING | FLAG_GAP))
@@ -380,38 +392,46 @@ class Tracker:
             status = PositionStatus.TRACKING
         if m.off_map:
             flags.add(PositionFlag.OFF_MAP.value)
-        if m.in_intersection:
+        lost = status is PositionStatus.LOST  # no map position claimed: published on no section
+        if m.in_intersection and not lost:
             flags.add(PositionFlag.IN_INTERSECTION.value)
-        if m.lane_confidence is not None and m.lane_confidence < cfg.ambiguous_lane_below:
+        if m.lane_confidence is not None and m.lane_confidence < cfg.ambiguous_lane_below and not lost:
             flags.add(PositionFlag.AMBIGUOUS_LANE.value)
-        if m.lane_id is not None and m.in_lane_probability < 0.5:
-            flags.add("off_lane")
+        if m.lane_id is not None and m.in_lane_probability < 0.5 and not lost:
+            flags.add(PositionFlag.OFF_LANE.value)
         prov = None
         if self._provenance is not None:
             p = self._provenance
             prov = Provenance(rsu_id=p.rsu_id, loop_id=p.loop_id, actuate_time_ns=p.actuate_time_ns,
                               distance_since_m=max(st.distance_m - p.odometer_m, 0.0),
-                              time_since_s=max((st.t_ns - p.actuate_time_ns) * 1e-9, 0.0))
+                              time_since_s=max((t_ns - p.actuate_time_ns) * 1e-9, 0.0))
         geo = self.index.to_geodetic(x_m, y_m)
-        lateral = None if m.lateral_offset_m is None else min(max(m.lateral_offset_m, -100.0), 100.0)
+        lateral = None if m.lateral_offset_m is None or lost else min(max(m.lateral_offset_m, -100.0), 100.0)
+        confidence = None if m.lane_confidence is None or lost else min(max(m.lane_confidence, 0.0), 1.0)
+        vid = self.vehicle_id
         return PositionReport(
+            sender_id=vid,
+            seq=seq,
+            sent_at_ns=t_ns,
+            vehicle_id=vid,
+            t_ns=t_ns,
             status=status,
-            section_id=m.section_id,
-            lane_id=m.lane_id,
-            s_m=None if m.s_m is None else max(m.s_m, 0.0),
-            distance_to_stop_line_m=m.distance_to_stop_line_m,
+            section_id=None if lost else m.section_id,
+            lane_id=None if lost else m.lane_id,
+            s_m=None if m.s_m is None or lost else max(m.s_m, 0.0),
+            distance_to_stop_line_m=None if lost else m.distance_to_stop_line_m,
             lateral_offset_m=lateral,
             x_m=x_m,
             y_m=y_m,
             lat_deg=None if geo is None else geo[0],
             lon_deg=None if geo is None else geo[1],
             heading_rad=st.heading_rad,
+            speed_mps=speed,
+            yaw_rate_rps=yaw_rate,
             sigma_along_m=sig_along,
             sigma_across_m=sig_across,
             error_ellipse=_ellipse(cov),
-            lane_confidence=None if m.lane_confidence is None else min(max(m.lane_confidence, 0.0), 1.0),
+            lane_confidence=confidence,
             provenance=prov,
             flags=tuple(flags),
-            **base,
-            **motion,
         )

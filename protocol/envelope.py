@@ -8,9 +8,11 @@ A message is one JSON object, UTF-8 (:func:`protocol.codec.encode`). Every messa
 * ``type`` -- the message type discriminator (``"loop_actuation"``, ``"calibration"``, ``"position"``,
   ``"heartbeat"``);
 * ``sender_id`` -- the ID of the process that sent it (an RSU, an OBU, a daemon);
-* ``seq`` -- per sender, increases by one per message sent (any message type), starting at 0; a receiver can
-  spot loss (a gap), duplicates and reordering by ``(sender_id, seq)``;
-* ``sent_at_ns`` -- when it was sent, UTC nanoseconds since the Unix epoch (the sender's clock);
+* ``seq`` -- per sender, increases by one per message sent (any message type); a receiver can spot loss (a gap),
+  duplicates and reordering by ``(sender_id, seq)``. Where it starts is the sender's choice: our daemons start at
+  their start time in microseconds, so a restarted sender's numbers still increase;
+* ``sent_at_ns`` -- when the message was made, UTC nanoseconds since the Unix epoch (the sender's clock); for a
+  position report that is its ``t_ns`` (the OBU makes and sends it on that grid time, at most one step later);
 * ``auth`` -- optional, reserved for message signing (:class:`Auth`); ``null`` when unsigned.
 
 Timestamps are integers in nanoseconds since the Unix epoch, UTC; every other quantity is SI, its unit in its name.

@@ -16,6 +16,10 @@ from protocol.errors import ProtocolError
 
 ID_MAX_LEN: Final = 64
 _FORBIDDEN = "/*$#?"
+OFF_MAP_SECTION: Final = "~"
+"""The section chunk of position keys of a vehicle that is on no section (``section_id`` None): reserved, never a
+section's ID (:func:`protocol.keys.position_key_for`; the road database's validation refuses it too)."""
+
 ID_PATTERN: Final = r"^[^/*$#?@\s\x00-\x1f\x7f][^/*$#?\s\x00-\x1f\x7f]*$"
 
 Id = Annotated[str, StringConstraints(min_length=1, max_length=ID_MAX_LEN, pattern=ID_PATTERN)]

@@ -11,7 +11,8 @@
 
 :data:`REGISTRY` holds the same as :class:`KeySpec` values, with each key's :class:`Qos`. Every ID is checked
 (:func:`protocol.ids.check_id`); a bad ID or a malformed key raises :class:`protocol.errors.ProtocolError` naming it.
-A vehicle not on any section (acquiring, lost) publishes under the reserved section chunk :data:`OFF_MAP_SECTION`.
+A vehicle not on any section (acquiring, lost) publishes under the reserved section chunk
+:data:`protocol.ids.OFF_MAP_SECTION` (``~``).
 
 This module does not import zenoh: :class:`Qos` names zenoh's enums by name; ``cvis.pubsub`` maps them.
 """
@@ -26,15 +27,12 @@ from protocol.calibration import CalibrationMessage
 from protocol.detector import LoopActuation
 from protocol.envelope import Envelope
 from protocol.errors import ProtocolError
-from protocol.ids import check_id
+from protocol.ids import OFF_MAP_SECTION, check_id
 from protocol.position import PositionReport
 from protocol.status import Heartbeat
 
 PREFIX: Final = "cvis/v1"
 """The versioned root of every key: a new, incompatible protocol version gets a new prefix."""
-
-OFF_MAP_SECTION: Final = "~"
-"""The section chunk of position keys of a vehicle that is on no section (``section_id`` None). Reserved."""
 
 PRIORITY_NAMES: Final = (
     "REAL_TIME",

@@ -29,7 +29,7 @@ from pydantic import Field, field_validator, model_validator
 
 from protocol.envelope import Envelope, TimeNs, WireModel
 from protocol.errors import field_error
-from protocol.ids import MAX_FLAGS, Flag, Id, normalise_flags
+from protocol.ids import MAX_FLAGS, OFF_MAP_SECTION, Flag, Id, normalise_flags
 
 #: Sanity bound of every coordinate and distance, metres.
 MAX_DISTANCE_M = 1e7
@@ -43,21 +43,42 @@ class PositionStatus(StrEnum):
     TRACKING = "tracking"
     """Calibrated, errors within bounds: the lane-level position is usable."""
     DEGRADED = "degraded"
-    """Errors have grown (long since the last calibration, or an ambiguous match): use with care."""
+    """On the section, but not to lane level: the 1-sigma across the road has grown past the lane-level bound (long
+    since the last calibration), or the inputs are stale (``can_timeout``, ``stale_steering``, ``gap``). The
+    ``lane_id`` is the best guess; ``lane_confidence`` and ``sigma_across_m`` say how good."""
     LOST = "lost"
-    """Errors too large or off the map: the position is not usable until the next calibration."""
+    """Errors too large, no CAN for seconds, or off the map: no map position is claimed (``section_id``, ``lane_id``,
+    ``s_m`` are null, so the report goes out on the off-map key chunk ``~``); ``x_m``/``y_m`` and their sigmas are
+    the last reckoning, not usable until the next calibration."""
 
 
 class PositionFlag(StrEnum):
-    """Flags a reckoning core knows of; ``flags`` may carry other (newer) names as well."""
+    """The flags our OBUs set; ``flags`` may carry other (newer) names as well, so a receiver must accept names it
+    does not know (``PositionFlag(name)`` raises for them: compare with the values instead)."""
 
     CALIBRATED = "calibrated"
-    """A calibration was applied at this sample."""
+    """A calibration was applied since the previous report."""
     CALIBRATION_REJECTED = "calibration_rejected"
+    """A calibration was rejected since the previous report (another vehicle's crossing, or one the reckoning
+    contradicts). With ``calibrated`` in the same report: of two crossings since the last report, one was taken and
+    one refused."""
     AMBIGUOUS_LANE = "ambiguous_lane"
+    """``lane_confidence`` is below the OBU's bound (0.6 by default): the lane is a guess between neighbours."""
+    OFF_LANE = "off_lane"
+    """The bumper is more likely outside every lane band than in one (on a marking, a shoulder)."""
     OFF_MAP = "off_map"
+    """The reckoned position matches no section or intersection (status ``lost``)."""
     IN_INTERSECTION = "in_intersection"
+    """Inside an intersection box (``section_id`` is the section it leads to)."""
     CAN_TIMEOUT = "can_timeout"
+    """No CAN sample for longer than the OBU's stale limit (0.5 s): the position is held, ``speed_mps`` and
+    ``yaw_rate_rps`` are null; ``lost`` after 3 s."""
+    STALE_STEERING = "stale_steering"
+    """The last sample's steering angle is held from an older frame (its frames are late or missing)."""
+    GAP = "gap"
+    """The last samples were further apart than the vehicle profile's gap limit (reckoned across the gap)."""
+    REVERSING = "reversing"
+    """The vehicle is moving backwards (``speed_mps`` is its magnitude)."""
 
 
 class ErrorEllipse(WireModel):
@@ -122,6 +143,8 @@ class PositionReport(Envelope):
 
     @model_validator(mode="after")
     def _consistent(self) -> PositionReport:
+        if self.section_id == OFF_MAP_SECTION:
+            raise field_error("section_id", f"{OFF_MAP_SECTION!r} is reserved (the key chunk of no section)")
         if self.section_id is None:
             for name in ("lane_id", "s_m", "distance_to_stop_line_m"):
                 if getattr(self, name) is not None:

@@ -13,7 +13,7 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 
-from protocol.keys import OFF_MAP_SECTION
+from protocol.ids import OFF_MAP_SECTION
 from road_db.geometry import Polyline, polyline_length_m, segment_lengths_m, self_intersections
 from road_db.models import Connection, Intersection, Lane, RoadDatabase, Section
 

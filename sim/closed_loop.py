@@ -333,7 +333,10 @@ def _new_vehicle(index: RoadIndex, world: World, vid: str, profile: VehicleProfi
     else:
         assoc = assoc.model_copy(update={"acquire": AcquireMode.HINT, "start_section_id": leg.section_id,
                                          "start_lane_id": leg.entry_lane_id})
-    cfg = base.model_copy(update={"association": assoc})
+    update: dict[str, object] = {"association": assoc}
+    if method == "paper":  # no integrity monitoring in the paper: never lost by our covariance envelope of its
+        update.update(lost_sigma_across_m=1e9, lost_sigma_along_m=1e9)  # method (a lost report claims no lane)
+    cfg = base.model_copy(update=update)
     tracker = Tracker(index, profile, method=method, vehicle_id=vid, config=cfg, params=params)
     if association == "all" and method == "ours":
         lane_id = leg.entry_lane_id

@@ -16,6 +16,7 @@ from obu.profile import builtin_profile_path, load_profile
 from obu.reckoning.types import LearnedParams, ReckonerConfig
 from obu.sample import MotionSample
 from obu.tracker import Tracker, TrackerConfig
+from protocol import keys
 from protocol.calibration import CalibrationMessage
 from protocol.codec import decode_position_report, encode
 from protocol.detector import LoopActuation
@@ -172,11 +173,23 @@ def test_bad_duplicate_and_stale_inputs() -> None:
     assert bad.reason == "lane_mismatch"
     assert tr.counters["duplicates"] == 1 and tr.counters["bad_messages"] == 1
     t_last = reports[-1].t_ns
+    assert reports[-1].speed_mps is not None and reports[-1].provenance is not None
     stale = tr.report(t_last + 1_000_000_000)
     assert stale.status is PositionStatus.DEGRADED and "can_timeout" in stale.flags
+    assert stale.section_id == reports[-1].section_id and stale.lane_id is not None  # degraded: still on its section
+    assert stale.speed_mps is None and stale.yaw_rate_rps is None  # the motion is not known without CAN
     lost = tr.report(t_last + 5_000_000_000)
     assert lost.status is PositionStatus.LOST
     assert lost.x_m == pytest.approx(stale.x_m, abs=1e-6)  # no extrapolation beyond stale_after_s
+    # lost claims no map position: the off-map key, as protocol.keys documents; the reckoned x/y stay
+    assert (lost.section_id, lost.lane_id, lost.s_m, lost.distance_to_stop_line_m, lost.lateral_offset_m,
+            lost.lane_confidence) == (None,) * 6
+    assert keys.position_key_for(lost) == keys.position_key(keys.OFF_MAP_SECTION, "veh1")
+    assert lost.sigma_across_m is not None and lost.x_m is not None
+    # the time since the calibration counts on while CAN is silent (it froze at the last sample)
+    assert stale.provenance is not None and lost.provenance is not None
+    assert lost.provenance.time_since_s == pytest.approx(stale.provenance.time_since_s + 4.0)
+    assert lost.provenance.distance_since_m == stale.provenance.distance_since_m
     assert tr.counters["reports"] == len(reports) + 2
 
 

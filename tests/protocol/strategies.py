@@ -25,7 +25,7 @@ from protocol import (
     is_id,
 )
 from protocol.envelope import INT64_MAX, Envelope
-from protocol.ids import FLAG_PATTERN
+from protocol.ids import FLAG_PATTERN, OFF_MAP_SECTION
 
 T = TypeVar("T")
 
@@ -128,7 +128,7 @@ provenances = st.builds(
 
 @st.composite
 def position_reports(draw: st.DrawFn) -> PositionReport:
-    section = draw(opt(ids))
+    section = draw(opt(ids.filter(lambda i: i != OFF_MAP_SECTION)))  # reserved: the key chunk of no section
     lane = draw(opt(ids)) if section is not None else None
     on_map = section is not None
     xy = draw(opt(st.tuples(floats(-1e7, 1e7), floats(-1e7, 1e7))))

@@ -120,6 +120,7 @@ def test_position_unavailable_is_none() -> None:
         ({"lon_deg": 1.0}, "lat_deg must be given with lon_deg"),
         ({"lane_confidence": 2.0}, "less than or equal to 1"),
         ({"speed_mps": float("nan")}, "finite number"),
+        ({"section_id": "~"}, "'~' is reserved"),  # the off-map key chunk: its key would read as no section
     ],
 )
 def test_position_cross_field_rules(changes: dict[str, object], message: str) -> None:
