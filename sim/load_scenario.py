@@ -56,7 +56,7 @@ from sim.route import Route, plan_route
 from sim.scenarios import ABREAST_STYLE, Scenario
 from sim.world import VehicleSpec
 
-__all__ = ["LOAD_DEFAULTS", "STREAM_SETS", "capacity", "load_scenario", "max_vehicles", "uses_corridor_streams"]
+__all__ = ["LOAD_DEFAULTS", "STREAM_SETS", "capacity", "load_scenario", "uses_corridor_streams"]
 
 CYCLE_S = 80.0
 _SPEED_MPS = 12.5
@@ -131,27 +131,6 @@ def _sensors(value: object) -> SensorConfig:
     if isinstance(value, str) and value in SENSOR_PRESETS:
         return SENSOR_PRESETS[value]
     raise ValueError(f"scenario 'load': sensors: unknown preset {value!r}; known: {', '.join(SENSOR_PRESETS)}")
-
-
-def max_vehicles(duration_s: float, lane_gap_s: float = LOAD_DEFAULTS["lane_gap_s"],
-                 tail_s: float = LOAD_DEFAULTS["tail_s"], lanes: frozenset[int] | None = None) -> int:
-    """An upper bound of the cars the corridor's spawn lanes take within ``duration_s`` (6 straight lanes, or those
-    of ``lanes``, their green windows, one car per ``lane_gap_s`` each)."""
-    horizon = max(duration_s - tail_s, 0.0)
-    total = 0
-    for name in (*_STRAIGHT["e"], *_STRAIGHT["w"]):
-        stream = _STREAMS[name]
-        if lanes is not None and _lane_number(stream.spawn_lane) not in lanes:
-            continue
-        t, n = 0.0, 0
-        while t <= horizon and n < 100_000:
-            if _in_window(stream, t):
-                n += 1
-                t += lane_gap_s
-            else:
-                t += 0.5
-        total += n
-    return total
 
 
 class _Planner:

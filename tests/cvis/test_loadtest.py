@@ -22,7 +22,7 @@ from cvis.loadtest_report import REPORT_SECTIONS
 from road_db import default_db_path
 from road_db.formats.json import load_road_db
 from road_db.index import RoadIndex
-from sim.load_scenario import load_scenario, max_vehicles
+from sim.load_scenario import load_scenario
 from sim.world import DEFAULT_T0_NS
 
 INDEX = RoadIndex.build(load_road_db(default_db_path()))
@@ -154,7 +154,6 @@ def test_the_load_scenario_mixes_groups_and_rejects_what_does_not_fit() -> None:
         load_scenario(INDEX, 0, vehicles=5, headway_s=0.2)
     with pytest.raises(ValueError, match="unknown option"):
         load_scenario(INDEX, 0, vehicles=5, lane_count=3)
-    assert 20 < max_vehicles(80.0) < 60
 
 
 def test_the_cli_names_a_scenario_that_does_not_fit() -> None:
