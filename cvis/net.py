@@ -15,13 +15,15 @@ from pathlib import Path
 from typing import Literal
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 log = logging.getLogger(__name__)
 
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
+_HOST_PORT_PROTOS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
+_PORT = re.compile(r"^.+:(\d{1,5})$")
 
 
 class ZenohSettings(BaseModel):
@@ -41,10 +43,17 @@ class ZenohSettings(BaseModel):
 
     @field_validator("connect", "listen")
     @classmethod
-    def _endpoints(cls, endpoints: list[str]) -> list[str]:
+    def _endpoints(cls, endpoints: list[str], info: ValidationInfo) -> list[str]:
+        lowest = 0 if info.field_name == "listen" else 1  # listening on port 0: any free port
         for e in endpoints:
             if not _ENDPOINT.match(e):
                 raise ValueError(f"endpoint {e!r} is not of the form <proto>/<address>, e.g. tcp/127.0.0.1:7447")
+            proto, _, address = e.partition("/")
+            if proto in _HOST_PORT_PROTOS:  # host:port, the port a number: a typo is bad input, not a lost router
+                port = _PORT.match(address.split("#", 1)[0].split("?", 1)[0])  # before metadata, config
+                if port is None or not lowest <= int(port.group(1)) <= 65535:
+                    raise ValueError(f"endpoint {e!r}: the address must end in :<port>, a port from {lowest} to "
+                                     "65535")
         return endpoints
 
 

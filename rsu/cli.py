@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from cvis.errors import CliError
+from cvis.errors import CliError, check_output_file
 from cvis.heap import freeze_startup_heap
 
 MAX_LATENCY_MS = 3_600_000.0
@@ -53,12 +53,14 @@ def replay(
     if not (math.isfinite(latency_ms) and 0.0 <= latency_ms <= MAX_LATENCY_MS):
         raise CliError(f"--latency-ms: must be a finite number of milliseconds in [0, {MAX_LATENCY_MS:.0f}], "
                        f"got {latency_ms}")
+    check_output_file(out, "--out")
     index = RoadIndex.build(load_road_db(road_db if road_db is not None else default_db_path()))
     if rsu is not None:
         try:
             index.rsu(rsu)
         except LookupError as exc:
             raise CliError(f"--rsu: {exc}") from None
+    out.parent.mkdir(parents=True, exist_ok=True)  # as the other commands' outputs
     try:
         summary = replay_files(index, out, sumo_instant=sumo_instant, actuations=actuations, rsu_id=rsu,
                                epoch_ns=epoch_ns, latency_ns=round(latency_ms * 1e6), speed_trap=speed_trap)

@@ -6,10 +6,12 @@ clock to find silent loops. Rules, checked in this order, each with its counter 
 
 1. ``wrong_rsu`` -- the actuation names another RSU;
 2. ``foreign_loop`` -- the loop is not one this RSU owns (not in the road database for it, or not in its subset);
-3. ``time_skew`` -- ``|on_time_ns - now_ns| > max_skew_ns`` (a detector clock off, or a stale message);
-4. ``duplicate`` -- same loop, same ``on_time_ns`` as an actuation already seen (except an *off update*: the same
-   actuation again with the ``off_time_ns`` that the first report did not have yet; it completes the occupancy,
-   counted as ``off_updates``, and gives no new calibration);
+3. ``time_skew`` -- ``|on_time_ns - now_ns| > max_skew_ns`` (a detector clock off, or a stale message); for an
+   *off update* (the loop's open actuation again, now with the ``off_time_ns`` the first report did not have: a
+   feed that reports on and off separately) ``|off_time_ns - now_ns|``, since its on time may be long past (a car
+   waiting on the loop at a red light);
+4. ``duplicate`` -- same loop, same ``on_time_ns`` as an actuation already seen (except an off update: it
+   completes the occupancy, counted as ``off_updates``, and gives no new calibration);
 5. ``out_of_order`` -- an ``on_time_ns`` earlier than the loop's newest seen one;
 6. ``chatter`` -- an on within ``debounce_ns`` after the loop's previous actuation (its off time if known, else its
    on time): the same vehicle (an on-off-on bounce), merged into it -- counted ``merged_chatter``, no calibration.
@@ -17,7 +19,9 @@ clock to find silent loops. Rules, checked in this order, each with its counter 
 Faults (per loop, set and cleared on transitions, each transition a counted ``detector_faults`` event):
 
 * ``stuck_on`` -- an occupancy (``occupancy_s`` or off - on) longer than ``stuck_on_ns``, or the feed itself says
-  ``stuck_on``; cleared by the next actuation with a normal (or unknown) occupancy;
+  ``stuck_on``, or (found by :meth:`Hygiene.check`) an open occupancy older than ``stuck_on_ns`` on a loop whose
+  feed has reported off times before (a feed that never reports them leaves every occupancy open); cleared by the
+  next actuation with a normal (or unknown) occupancy;
 * ``silent`` -- no actuation for ``silent_ns`` while another owned loop had one within ``silent_ns`` (a dead loop
   among live ones), or for ``silent_abs_ns`` whatever the others do (when set); the daemon's start counts as
   activity. Cleared by the loop's next actuation.
@@ -101,6 +105,8 @@ class _Loop:
     last_on_ns: int | None = None
     last_off_ns: int | None = None
     """Off time of the newest actuation (merged bounces extend it), None while unknown."""
+    offs_seen: bool = False
+    """The feed has given this loop an off time: an actuation left without one is an open occupancy."""
     faults: set[Fault] = field(default_factory=set)
 
 
@@ -171,15 +177,22 @@ class Hygiene:
         st = self._loops.get(act.loop_id)
         if st is None:
             return self._reject(Reason.FOREIGN_LOOP, f"{where}: not a loop of RSU {self.rsu_id!r}")
+        limit_ns = self.config.max_skew_ns
+        if (st.last_on_ns is not None and act.on_time_ns == st.last_on_ns and st.last_off_ns is None
+                and act.off_time_ns is not None):  # the off update of the open occupancy: judged by its off time
+            skew_ns = act.off_time_ns - now_ns
+            if abs(skew_ns) > limit_ns:
+                return self._reject(Reason.TIME_SKEW, f"{where}: off time {skew_ns / 1e9:+.3f} s from the RSU "
+                                    f"clock (limit {limit_ns / 1e9:g} s)")
+            st.last_off_ns = act.off_time_ns
+            st.offs_seen = True
+            changes = self._occupancy_faults(act, st)
+            return self._reject(Reason.OFF_UPDATE, f"{where}: off time {act.off_time_ns}", changes)
         skew_ns = act.on_time_ns - now_ns
-        if abs(skew_ns) > self.config.max_skew_ns:
+        if abs(skew_ns) > limit_ns:
             return self._reject(Reason.TIME_SKEW, f"{where}: {skew_ns / 1e9:+.3f} s from the RSU clock "
-                                f"(limit {self.config.max_skew_ns / 1e9:g} s)")
+                                f"(limit {limit_ns / 1e9:g} s)")
         if st.last_on_ns is not None and act.on_time_ns == st.last_on_ns:
-            if st.last_off_ns is None and act.off_time_ns is not None:
-                st.last_off_ns = act.off_time_ns
-                changes = self._occupancy_faults(act, st)
-                return self._reject(Reason.OFF_UPDATE, f"{where}: off time {act.off_time_ns}", changes)
             return self._reject(Reason.DUPLICATE, f"{where}: already seen")
         if st.last_on_ns is not None and act.on_time_ns < st.last_on_ns:
             return self._reject(Reason.OUT_OF_ORDER, f"{where}: older than the loop's newest ({st.last_on_ns})")
@@ -192,6 +205,7 @@ class Hygiene:
                                 f"previous one (debounce {self.config.debounce_ns / 1e6:g} ms): merged", changes)
         st.last_on_ns = act.on_time_ns
         st.last_off_ns = act.off_time_ns
+        st.offs_seen = st.offs_seen or act.off_time_ns is not None
         changes += self._occupancy_faults(act, st)
         self._counters["actuations_accepted"] += 1
         return Verdict(True, None, "", changes)
@@ -227,10 +241,18 @@ class Hygiene:
         return (change,) if change is not None else ()
 
     def check(self, now_ns: int) -> list[FaultChange]:
-        """Find loops that went silent by ``now_ns`` (UTC ns); returns the fault changes (to log)."""
+        """Find loops that went silent, or stay occupied with no off time, by ``now_ns`` (UTC ns); returns the fault
+        changes (to log)."""
         cfg = self.config
         out: list[FaultChange] = []
         for loop_id, st in self._loops.items():
+            if (st.offs_seen and st.last_on_ns is not None and st.last_off_ns is None
+                    and now_ns - st.last_on_ns > cfg.stuck_on_ns):
+                change = self._set(st, loop_id, Fault.STUCK_ON, True, now_ns,
+                                   f"occupied for {(now_ns - st.last_on_ns) / 1e9:.0f} s with no off time "
+                                   f"(limit {cfg.stuck_on_ns / 1e9:g} s)")
+                if change is not None:
+                    out.append(change)
             idle_ns = now_ns - st.last_activity_ns
             others_active = any(
                 other is not st and other.last_on_ns is not None and now_ns - other.last_activity_ns <= cfg.silent_ns

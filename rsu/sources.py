@@ -172,6 +172,13 @@ class ReplaySource(DetectorSource):
         if self.epoch_ns is None and self.realtime:
             self.epoch_ns = now_ns + self.lead_ns
         self._started = True
+        other = self.counters["source_other_rsu"]
+        if not self._items:  # a wrong file or --rsu-id: say so, instead of running on with nothing to send
+            log.warning("%s source: no actuation for this RSU%s", self.kind,
+                        f" (all {other} are other RSUs')" if other else " (the source is empty)")
+        elif other:
+            log.info("%s source: %d actuations for this RSU, %d of other RSUs skipped", self.kind,
+                     len(self._items), other)
 
     def _mapped(self, act: LoopActuation) -> LoopActuation:
         """``act`` with its times rewritten onto the epoch; :class:`ProtocolError` when they are not valid."""

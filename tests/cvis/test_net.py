@@ -33,6 +33,22 @@ def test_bad_endpoint_is_rejected_with_its_name() -> None:
         ZenohSettings(connect=["127.0.0.1:7447"])
 
 
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:99999", "tcp/127.0.0.1", "udp/127.0.0.1:0", "tcp/host:port"])
+def test_an_endpoint_without_a_valid_port_is_bad_input(endpoint: str) -> None:
+    """It used to pass, and the daemon then retried it as an unreachable router for 30 s (exit 1, not 2)."""
+    with pytest.raises(ValidationError, match="the address must end in :<port>, a port from 1 to 65535"):
+        ZenohSettings(connect=[endpoint])
+    if not endpoint.endswith(":0"):  # listening on port 0 is any free port
+        with pytest.raises(ValidationError, match="port from 0 to 65535"):
+            ZenohSettings(listen=[endpoint])
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/localhost:1", "udp/10.0.0.1:65535",
+                                      "tcp/127.0.0.1:7447#iface=lo", "unixsock-stream//tmp/zenoh.sock"])
+def test_valid_endpoints_pass(endpoint: str) -> None:
+    assert ZenohSettings(connect=[endpoint]).connect == [endpoint]
+
+
 def test_config_file_then_fields_on_top(tmp_path: Path) -> None:
     f = tmp_path / "z.json5"
     f.write_text('{ mode: "peer", scouting: { multicast: { enabled: true } }, queries_default_timeout: 1234 }')

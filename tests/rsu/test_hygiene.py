@@ -107,10 +107,41 @@ def test_stuck_on_reported_by_the_feed_and_by_an_off_update() -> None:
     h = hygiene(stuck_on_ns=60 * S, max_skew_ns=1000 * S)
     assert h.admit(act("L1", T0, faults=("stuck_on",)), T0).faults[0].fault is Fault.STUCK_ON
     assert h.counters["feed_faults"] == 1
-    h2 = hygiene(stuck_on_ns=60 * S, max_skew_ns=1000 * S)
+    h2 = hygiene(stuck_on_ns=60 * S)  # the default skew limit (2 s): the off update is judged by its off time
     h2.admit(act("L3", T0), T0)
     v = h2.admit(act("L3", T0, T0 + 61 * S), T0 + 61 * S)
     assert v.reason is Reason.OFF_UPDATE and [c.active for c in v.faults] == [True]
+    assert h2.counters["rejected_time_skew"] == 0
+
+
+def test_an_off_update_long_after_the_on_is_no_clock_problem() -> None:
+    """A car waiting 30 s on the loop at a red light: the off comes 30 s after the on, on a feed that reports them
+    apart. Only the off time is compared with the clock (a far one is still time_skew)."""
+    h = hygiene()
+    assert h.admit(act("L1", T0), T0).accepted
+    v = h.admit(act("L1", T0, T0 + 30 * S), T0 + 30 * S + 5 * MS)
+    assert v.reason is Reason.OFF_UPDATE and v.faults == ()
+    assert (h.counters["off_updates"], h.counters["rejected_time_skew"]) == (1, 0)
+    assert h.admit(act("L2", T0 + 31 * S), T0 + 31 * S).accepted
+    late = h.admit(act("L2", T0 + 31 * S, T0 + 32 * S), T0 + 40 * S)  # its off reported 8 s late
+    assert late.reason is Reason.TIME_SKEW and "off time -8.000 s" in late.message
+
+
+def test_an_occupancy_left_open_is_stuck_on_where_the_feed_reports_offs() -> None:
+    h = hygiene(stuck_on_ns=60 * S)
+    h.admit(act("L1", T0, T0 + 300 * MS), T0)  # the feed reports off times (here with the on)
+    h.admit(act("L1", T0 + 10 * S), T0 + 10 * S)  # on ... and never off
+    assert h.check(T0 + 60 * S) == []
+    [change] = h.check(T0 + 71 * S)
+    assert (change.loop_id, change.fault, change.active) == ("L1", Fault.STUCK_ON, True)
+    assert "with no off time" in change.message and h.flags() == ("stuck_on",)
+    assert h.check(T0 + 72 * S) == []  # no new transition
+    cleared = h.admit(act("L1", T0 + 80 * S, T0 + 80 * S + 200 * MS), T0 + 80 * S)
+    assert [(c.fault, c.active) for c in cleared.faults] == [(Fault.STUCK_ON, False)]
+    # a feed that never reports off times leaves every occupancy open: no stuck_on from that
+    on_only = hygiene(stuck_on_ns=60 * S)
+    on_only.admit(act("L2", T0), T0)
+    assert [c.fault for c in on_only.check(T0 + 600 * S)] == []
 
 
 def test_per_loop_flags_use_valid_flag_names_only() -> None:

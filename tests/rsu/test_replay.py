@@ -103,6 +103,10 @@ def test_cli_from_jsonl(tmp_path: Path) -> None:
     proc = _rsu("replay", "--actuations", str(src), "--out", str(out), "--rsu", "rsu_I2")
     assert proc.returncode == 0, proc.stderr
     assert [decode_calibration(line.encode()).loop_id for line in out.read_text().splitlines()] == ["lp_w_link_0"]
+    deeper = tmp_path / "new" / "dir" / "cal.jsonl"  # its folders are made, as the other commands' outputs
+    assert _rsu("replay", "--actuations", str(src), "--out", str(deeper)).returncode == 0 and deeper.is_file()
+    bad = _rsu("replay", "--actuations", str(src), "--out", str(tmp_path))
+    assert bad.returncode == 2 and f"error: --out {tmp_path}: is a directory" in bad.stderr
 
 
 def test_cli_keeps_the_good_actuations_of_a_mixed_file(tmp_path: Path) -> None:

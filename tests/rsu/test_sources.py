@@ -372,3 +372,17 @@ def test_traci_vehicles_whose_times_map_beyond_int64_are_problem_events(sumo_wor
     assert "LoopActuation.on_time_ns: " in problems[0].message
     assert "is not a UTC ns time (0 to 9223372036854775807)" in problems[0].message
     assert "vehicle entering at SUMO time 5.8" in problems[0].message
+
+
+def test_a_replay_with_nothing_for_this_rsu_says_so(caplog: pytest.LogCaptureFixture) -> None:
+    """A file of another RSU's actuations (a wrong --rsu-id or file) used to run and exit 0 without a word."""
+    src = ReplaySource("jsonl", items(act("lp_e_drop_0", T_FILE, rsu="rsu_I2")), rsu_id="rsu_I1", realtime=False)
+    with caplog.at_level("INFO", logger="rsu.sources"):
+        src.start(None, EPOCH)
+    assert "jsonl source: no actuation for this RSU (all 1 are other RSUs')" in caplog.text
+    caplog.clear()
+    mixed = ReplaySource("jsonl", items(act("lp_e_link_0", T_FILE), act("lp_e_drop_0", T_FILE, rsu="rsu_I2")),
+                         rsu_id="rsu_I1", realtime=False)
+    with caplog.at_level("INFO", logger="rsu.sources"):
+        mixed.start(None, EPOCH)
+    assert "1 actuations for this RSU, 1 of other RSUs skipped" in caplog.text
