@@ -16,6 +16,7 @@ from typing import Any, TypeVar
 
 from pydantic import ValidationError
 from pydantic_settings import BaseSettings, InitSettingsSource, PydanticBaseSettingsSource
+from pydantic_settings import SettingsError as EnvParseError
 
 _S = TypeVar("_S", bound=BaseSettings)
 
@@ -100,11 +101,15 @@ def load_layered(
         if adjust_toml is not None:
             toml = adjust_toml(toml, config.parent)
     token = _TOML_DATA.set(toml)
+    env = sorted(k for k in os.environ if k.upper().startswith(env_prefix))
     try:
         return cls(**prune(overrides or {}))
+    except EnvParseError as exc:  # pydantic-settings' own, naming no variable: a list or group not in JSON
+        raise SettingsError(
+            f"environment {', '.join(env) or env_prefix + '*'}: {exc}: a list or a group of settings in one variable "
+            f"is JSON, e.g. {env_prefix}ZENOH__CONNECT='[\"tcp/127.0.0.1:7447\"]'") from None
     except ValidationError as exc:
         where = str(config) if config is not None else "settings"
-        env = sorted(k for k in os.environ if k.upper().startswith(env_prefix))
         if env:
             where += f" (with environment {', '.join(env)})"
         problems = []
