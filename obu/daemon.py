@@ -53,7 +53,9 @@ On the network, for vehicle ``V``
   ``no_router``, ``can_silent``, ``replay_done``, ``listening_all``, ``can_log_damaged`` (a replayed log's bad lines
   skipped: ``feed_bad_lines``, ``feed_read_errors``), ``can_time_outliers`` (frames far ahead of the time line),
   ``can_time_stepped_back`` (the time line restarted), ``internal_errors`` (the tracker raised -- a defect of ours --
-  and was restarted afresh: ``internal_errors``, logged with the traceback; the daemon goes on);
+  and was restarted afresh: ``internal_errors``, logged with the traceback; the daemon goes on), ``id_conflict``
+  (another daemon answers for ``V``, so two cars' positions interleave under one key: asked every ``id_check_s``
+  by :mod:`cvis.id_conflict`, counter ``id_conflict_replies``, logged as an error naming its zenoh session);
 * calibration subscriptions ``cvis/v1/calibration/{section}/*`` for the sections of
   :func:`obu.subscriptions.sections_to_subscribe` around the matched section, re-declared (new ones first, so there
   is no gap) when the reported section changes. Before the first matched section: the start hint's section and
@@ -79,6 +81,8 @@ from contextlib import ExitStack
 import can
 import zenoh
 
+from cvis.id_conflict import COUNTER as ID_CONFLICT_COUNTER
+from cvis.id_conflict import IdConflictCheck
 from cvis.net import open_session_retrying
 from cvis.pubsub import reply
 from obu.can.decoder import FrameDecoder
@@ -149,6 +153,7 @@ class ObuDaemon:
             "subscription_changes", "router_reconnects", "calibrations_dropped_time_line", "internal_errors",
         ), 0)
         self._logged: dict[str, int] = {}
+        self._ids = IdConflictCheck("obu", self.vehicle_id, settings.id_check_s, status_key("obu", self.vehicle_id))
         self._inbox = Inbox(settings.queue_size, clock_ns, max_batch=_MAX_BATCH)
         self.state: StateKeeper | None = None
         params = None
@@ -274,6 +279,7 @@ class ObuDaemon:
             self._next_state_check = now + 1.0
             self._update_link()
             self._save_state(final=False)
+            self._ids.turn(self.session, round(now * 1e9))
         feed = self.feed
         if feed is not None and feed.done and self.settings.can.exit_at_end and self._inbox.empty() \
                 and now - self._last_sample_mono > self._silence_s:
@@ -486,6 +492,8 @@ class ObuDaemon:
         """Every counter of the daemon, its tracker, CAN listener and decoder, feed and state file."""
         self.counters["queue_overflow"] = self._inbox.overflow
         self.counters["queue_high_water"] = self._inbox.high_water
+        self.counters[ID_CONFLICT_COUNTER] = self._ids.watch.replies
+        self.counters["id_check_errors"] = self._ids.errors
         return gather_counters(daemon=self.counters, listener=self._listener.counters(), tracker=self.tracker.counters,
                                feed=None if self.feed is None else self.feed.counters,
                                state=None if self.state is None else self.state.counters)
@@ -497,7 +505,7 @@ class ObuDaemon:
                                 link_up=self._link_up,
                                 can_silent=self._mono() - self._last_sample_mono >= self._silence_s,
                                 replay_done=self.feed is not None and self.feed.done,
-                                listening_all=self._subs.listening_all)
+                                listening_all=self._subs.listening_all, id_conflict=self._ids.conflict)
         return Heartbeat(
             sender_id=self.vehicle_id, seq=self._next_seq(), sent_at_ns=self._clock_ns(), role="obu",
             uptime_s=max(self._mono() - self._t0_mono, 0.0), counters=counters, flags=flags,

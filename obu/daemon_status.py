@@ -40,7 +40,7 @@ def gather_counters(*, daemon: Mapping[str, int], listener: Mapping[str, int], t
 
 
 def heartbeat_flags(counters: Mapping[str, int], *, status: str | None, link_up: bool, can_silent: bool,
-                    replay_done: bool, listening_all: bool) -> tuple[str, ...]:
+                    replay_done: bool, listening_all: bool, id_conflict: bool = False) -> tuple[str, ...]:
     """The heartbeat's flags, from the gathered ``counters`` and the daemon's state (at most ``MAX_FLAGS``)."""
     flags: list[str] = []
     if status is not None:
@@ -53,6 +53,8 @@ def heartbeat_flags(counters: Mapping[str, int], *, status: str | None, link_up:
         flags.append("replay_done")
     if listening_all:
         flags.append("listening_all")
+    if id_conflict:
+        flags.append("id_conflict")  # another daemon answers for this vehicle ID: their positions interleave
     if counters.get("feed_bad_lines", 0) or counters.get("feed_read_errors", 0):
         flags.append("can_log_damaged")  # bad lines skipped, or a reader that could not go on
     if counters.get("can_time_outliers", 0):

@@ -251,6 +251,10 @@ class ObuSettings(TomlLayeredSettings):
     queue_size: int = Field(default=100_000, ge=16, le=10_000_000, description="input queue before overflow")
     startup_connect_timeout_s: float = Field(default=30.0, ge=0.0, le=3600.0, description="wait for the router")
     reconnect_period_max_s: float = Field(default=1.0, gt=0.0, le=60.0, description="zenoh reconnect retry cap")
+    id_check_s: float = Field(
+        default=10.0, ge=0.0, le=3600.0,
+        description="ask this vehicle's status key this often whether another daemon answers for the same "
+        "vehicle_id (flag id_conflict, logged); 0: never")
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
     can: CanFeedSettings
     start: StartHint = Field(default_factory=StartHint)

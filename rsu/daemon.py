@@ -16,7 +16,13 @@ On the network, for RSU ``R``:
   hygiene rule --, ``merged_chatter``, ``detector_faults``, ``calibrations_held`` / ``_expired``,
   ``queue_overflow``, ...), flags (``stuck_on``,
   ``silent`` and per loop ``stuck_on_<loop>``, ``silent_<loop>``; ``no_router``, ``settling``, ``holding``,
-  ``source_done``) and uptime.
+  ``source_done``, ``id_conflict``) and uptime.
+
+Two RSUs started with one ID would publish every calibration of its loops twice, under one sender: every
+``id_check_s`` the daemon asks its own status key whether another session answers (:mod:`cvis.id_conflict`); while
+one does, the flag ``id_conflict`` is up and the counter ``id_conflict_replies`` counts, and the start and end of the
+conflict are logged as errors / warnings naming the other session's zenoh id. It goes on publishing: which of the
+two is the right one, only the operator knows.
 
 Sequence numbers: one counter for every message this RSU sends (calibrations and heartbeats, as the envelope rule
 says), starting at the start time in microseconds since the Unix epoch (``time_ns() // 1000``). So ``seq`` keeps
@@ -49,6 +55,9 @@ from pathlib import Path
 import zenoh
 from pydantic import ValidationError
 
+from cvis.id_conflict import COUNTER as ID_CONFLICT_COUNTER
+from cvis.id_conflict import FLAG as ID_CONFLICT_FLAG
+from cvis.id_conflict import IdConflictCheck
 from cvis.net import open_session_retrying
 from cvis.pubsub import declare_publisher, is_matching, reply
 from protocol.codec import encode
@@ -130,6 +139,7 @@ class RsuDaemon:
             "rejected_bad_input", "rejected_bad_time", "rejected_calibration", "router_reconnects", "latency_us_last",
             "latency_us_max",
         ), 0)
+        self._ids = IdConflictCheck("rsu", self.rsu_id, settings.id_check_s, status_key("rsu", self.rsu_id))
         self._held: dict[str, deque[_Held]] = {loop: deque() for loop in loops}
         self._logged: dict[str, int] = {}
         self._link_up = False
@@ -157,7 +167,8 @@ class RsuDaemon:
 
     def heartbeat(self) -> Heartbeat:
         """The status now: counters of the daemon, its hygiene and its source; flags; uptime."""
-        counters = {**self.counters, **self.hygiene.counters, **self.source.counters}
+        counters = {**self.counters, **self.hygiene.counters, **self.source.counters,
+                    ID_CONFLICT_COUNTER: self._ids.watch.replies, "id_check_errors": self._ids.errors}
         own: list[str] = []
         if not self._link_up:
             own.append("no_router")
@@ -167,6 +178,8 @@ class RsuDaemon:
             own.append("holding")
         if self.source.done:
             own.append("source_done")
+        if self._ids.conflict:
+            own.append(ID_CONFLICT_FLAG)
         flags = tuple(own) + self.hygiene.flags(MAX_FLAGS - len(own))
         return Heartbeat(
             sender_id=self.rsu_id, seq=self._next_seq(), sent_at_ns=self._clock_ns(), role="rsu",
@@ -222,6 +235,7 @@ class RsuDaemon:
                 self._handle(event)
             self._flush(self._clock_ns())
             self._serve(queryable)
+            self._ids.turn(session, time.monotonic_ns())
             if now >= next_check_ns:
                 for change in self.hygiene.check(now):
                     log.warning("%s", change.message)

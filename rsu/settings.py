@@ -147,6 +147,10 @@ class RsuSettings(TomlLayeredSettings):
         description="main loop period when idle: link checks, held calibrations, status queries (live data and a "
         "replay's due times wake the loop at once)")
     queue_size: int = Field(default=100_000, ge=16, le=10_000_000, description="zenoh feed queue before overflow")
+    id_check_s: float = Field(
+        default=10.0, ge=0.0, le=3600.0,
+        description="ask this RSU's status key this often whether another daemon answers for the same rsu_id "
+        "(flag id_conflict, logged); 0: never")
 
     @field_validator("loops")
     @classmethod

@@ -281,6 +281,59 @@ def test_signals_stop_the_daemon_cleanly_and_quickly(sig: int) -> None:
     assert gone is not None and gone.kind == zenoh.SampleKind.DELETE  # the token was undeclared
 
 
+def _heartbeats(session: zenoh.Session) -> list[tuple[str, Heartbeat]]:
+    """Every RSU answering for RSU's ID (consolidation off), with its session's zenoh id."""
+    out = []
+    for rep in session.get(status_key("rsu", RSU), consolidation=zenoh.ConsolidationMode.NONE, timeout=1.0):
+        if rep.ok is not None and rep.replier_id is not None:
+            out.append((str(rep.replier_id.zid), decode_heartbeat(rep.ok.payload.to_bytes())))
+    return out
+
+
+def test_two_rsus_with_one_id_both_raise_id_conflict_until_one_stops() -> None:
+    """Both would publish every calibration of the loops twice, under one sender: each flags and logs it."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    env = {"CVIS_RSU_ID_CHECK_S": "0.2"}
+    router = start_router(endpoint)
+    first = second = None
+    try:
+        first = start_rsu(endpoint, env=env)
+        second = start_rsu(endpoint, env=env)
+        with zenoh.open(client_config(endpoint)) as session:
+            deadline = time.monotonic() + 15
+            beats = _heartbeats(session)
+            while not (len(beats) == 2 and all("id_conflict" in hb.flags for _, hb in beats)):
+                assert time.monotonic() < deadline, beats
+                time.sleep(0.1)
+                beats = _heartbeats(session)
+            assert all(hb.counters["id_conflict_replies"] >= 1 for _, hb in beats)
+            zids = {z for z, _ in beats}
+            assert len(zids) == 2
+            for proc in (first, second):  # each names the other's session
+                line = proc.wait_for("another daemon answers as rsu 'rsu_I1'")
+                assert "ERROR" in line and any(z in line for z in zids)
+            assert second.stop() == 0
+            deadline = time.monotonic() + 15
+            while not ((beats := _heartbeats(session)) and len(beats) == 1 and "id_conflict" not in beats[0][1].flags):
+                assert time.monotonic() < deadline, beats
+                time.sleep(0.1)
+            first.wait_for("is gone")
+    finally:
+        for proc in (first, second):
+            if proc is not None:
+                proc.stop()
+        router.stop()
+
+
+def test_one_rsu_alone_raises_no_id_conflict(live: tuple[str, Proc]) -> None:
+    """Its own status queryable does not count: the check asks other sessions only."""
+    endpoint, rsu = live
+    with zenoh.open(client_config(endpoint)) as session:
+        status = query_status(session)
+    assert "id_conflict" not in status.flags and status.counters["id_conflict_replies"] == 0
+    assert not any("another daemon answers" in line for line in rsu.lines)
+
+
 def test_the_daemon_waits_for_a_router_that_starts_later() -> None:
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     rsu = Proc(subprocess.Popen([sys.executable, "-m", "cvis", "rsu", "run", "--rsu-id", RSU, "--connect", endpoint],
@@ -408,6 +461,16 @@ def test_settings_precedence_cli_over_environment_over_file(tmp_path: Path, monk
     conf.write_text('rsu_id = "rsu_I1\n')
     with pytest.raises(SettingsError, match="invalid TOML"):
         load_settings(conf)
+
+
+def test_a_list_in_the_environment_not_in_json_names_the_variable(monkeypatch: pytest.MonkeyPatch) -> None:
+    """pydantic-settings' own error named no variable and did not say lists are JSON there."""
+    monkeypatch.setenv("CVIS_RSU_ZENOH__CONNECT", "tcp/127.0.0.1:1")
+    with pytest.raises(SettingsError, match=r"environment CVIS_RSU_ZENOH__CONNECT: .*is JSON, e\.g\. "
+                       r"CVIS_RSU_ZENOH__CONNECT='\[\"tcp/127\.0\.0\.1:7447\"\]'"):
+        load_settings(None, {"rsu_id": "rsu_I1"})
+    monkeypatch.setenv("CVIS_RSU_ZENOH__CONNECT", '["tcp/127.0.0.1:1"]')
+    assert load_settings(None, {"rsu_id": "rsu_I1"}).zenoh.connect == ["tcp/127.0.0.1:1"]
 
 
 def test_the_example_config_is_valid() -> None:
