@@ -56,6 +56,9 @@ def _mount() -> None:
     from cvis.loadtest_cli import loadtest
 
     app.command("loadtest", help="Multi-vehicle load test of calibration on loopback.")(loadtest)
+    from cvis.status import status
+
+    app.command("status")(status)
     from cvis.demo import demo
 
     app.command("demo")(demo)
