@@ -13,7 +13,8 @@ On the network, for RSU ``R``:
   (``actuations_seen``, ``messages_sent`` (calibrations published), ``rejected_<reason>`` -- ``bad_payload``,
   ``key_mismatch``, ``bad_time`` (a replay's or TraCI's time that maps onto no valid UTC ns time), ``bad_input``
   (other bad file lines), ``calibration`` (an actuation that gives no valid calibration message) and one per
-  hygiene rule --, ``merged_chatter``, ``detector_faults``, ``calibrations_held`` / ``_expired``,
+  hygiene rule --, ``merged_chatter``, ``detector_faults``, ``calibrations_held`` (had to wait: no router,
+  settling, nobody listening, a publish error; not a burst sent at once) / ``_expired``,
   ``queue_overflow``, ...), flags (``stuck_on``,
   ``silent`` and per loop ``stuck_on_<loop>``, ``silent_<loop>``; ``no_router``, ``settling``, ``holding``,
   ``source_done``, ``id_conflict``) and uptime.
@@ -109,6 +110,8 @@ class _Held:
     held_at_ns: int
     arrived_ns: int
     """Wall clock when it reached the daemon (for the latency counters)."""
+    waited: bool = False
+    """Counted in ``calibrations_held``: it could not be sent on the turn it was accepted."""
 
 
 class RsuDaemon:
@@ -292,8 +295,6 @@ class RsuDaemon:
         held = self._held[act.loop_id]
         now = self._clock_ns()
         held.append(_Held(act, now, event.wall_ns if event.wall_ns is not None else now))
-        if len(held) > 1 or not self._can_send(act.loop_id, now):
-            self._count("calibrations_held")
 
     def _can_send(self, loop_id: str, now_ns: int) -> bool:
         return self._link_up and now_ns >= self._settle_until_ns and is_matching(self._publishers[loop_id])
@@ -304,6 +305,8 @@ class RsuDaemon:
             if not held:
                 continue
             sendable = self._can_send(loop_id, now_ns)
+            if not sendable:
+                self._count_waiting(held)
             while held:
                 item = held[0]
                 if not sendable:
@@ -318,8 +321,18 @@ class RsuDaemon:
                     continue
                 if not self._publish(item):
                     sendable = False  # a publish error: retry next tick, until it expires
+                    self._count_waiting(held)
                     continue
                 held.popleft()
+
+    def _count_waiting(self, held: deque[_Held]) -> None:
+        """Count in ``calibrations_held`` the calibrations of ``held`` that wait for the first time (the newest:
+        the ones counted before are a prefix of the queue). A burst sent at once is not held."""
+        for item in reversed(held):
+            if item.waited:
+                break
+            item.waited = True
+            self._count("calibrations_held")
 
     def _publish(self, item: _Held) -> bool:
         act = item.actuation

@@ -249,6 +249,29 @@ def test_a_calibration_waits_for_its_first_subscriber(live: tuple[str, Proc]) ->
     assert "holding" not in after.flags
 
 
+def test_a_burst_sent_at_once_is_not_counted_as_held(live: tuple[str, Proc]) -> None:
+    """``calibrations_held`` counts calibrations that had to wait (no router, settling, nobody listening), not the
+    ones queued behind another of the same loop in one turn and sent with it (it used to count those)."""
+    endpoint, _ = live
+    loop = MY_LOOPS[7]
+    with zenoh.open(client_config(endpoint)) as detector, zenoh.open(client_config(endpoint)) as obu:
+        listener = Listener(obu)
+        pub = declare_publisher(detector, detector_key(RSU, loop), DETECTOR_QOS)
+        while not is_matching(pub):
+            time.sleep(0.01)
+        time.sleep(0.5)  # the listener's subscription reaches the RSU's publisher
+        before = query_status(detector)
+        now = time.time_ns()
+        burst = [actuation(loop, now - 1_200 * MS + i * 40 * MS, now - 1_190 * MS + i * 40 * MS) for i in range(30)]
+        for a in burst:  # faster than the RSU's turns: several arrive in one poll
+            pub.put(encode(a))
+        got = listener.wait(len(burst))
+        after = query_status(detector, until=lambda hb: hb.counters["messages_sent"]
+                             >= before.counters["messages_sent"] + len(burst))
+    assert [r.msg.actuate_time_ns for r in got] == [a.on_time_ns for a in burst]
+    assert after.counters["calibrations_held"] == before.counters["calibrations_held"]
+
+
 # --- lifecycle -------------------------------------------------------------------------------------------------
 
 
