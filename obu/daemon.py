@@ -83,6 +83,7 @@ import zenoh
 
 from cvis.id_conflict import COUNTER as ID_CONFLICT_COUNTER
 from cvis.id_conflict import IdConflictCheck
+from cvis.log_budget import LogBudget
 from cvis.net import open_session_retrying
 from cvis.pubsub import reply
 from obu.can.decoder import FrameDecoder
@@ -152,7 +153,7 @@ class ObuDaemon:
             "latest_queries", "bad_payloads", "key_mismatches", "queue_high_water", "queue_overflow",
             "subscription_changes", "router_reconnects", "calibrations_dropped_time_line", "internal_errors",
         ), 0)
-        self._logged: dict[str, int] = {}
+        self._log_budget = LogBudget()  # rejected inputs: the first 20 of a kind every 10 min at WARNING
         self._ids = IdConflictCheck("obu", self.vehicle_id, settings.id_check_s, status_key("obu", self.vehicle_id))
         self._inbox = Inbox(settings.queue_size, clock_ns, max_batch=_MAX_BATCH)
         self.state: StateKeeper | None = None
@@ -407,11 +408,8 @@ class ObuDaemon:
         self._warn(item.code, f"calibration on {item.key}: {item.reason}")
 
     def _warn(self, code: str, message: str) -> None:
-        n = self._logged.get(code, 0) + 1
-        self._logged[code] = n
-        level = logging.WARNING if n <= _LOG_FIRST else logging.DEBUG
-        suffix = f" (further {code} logged at debug level)" if n == _LOG_FIRST else ""
-        log.log(level, "%s [%s]%s", message, code, suffix)
+        level, text = self._log_budget.line(code, message, round(self._mono() * 1e9))
+        log.log(level, "%s", text)
 
     def _log_outcomes(self) -> None:
         for out in self.tracker.drain_outcomes():

@@ -59,6 +59,7 @@ from pydantic import ValidationError
 from cvis.id_conflict import COUNTER as ID_CONFLICT_COUNTER
 from cvis.id_conflict import FLAG as ID_CONFLICT_FLAG
 from cvis.id_conflict import IdConflictCheck
+from cvis.log_budget import LogBudget
 from cvis.net import open_session_retrying
 from cvis.pubsub import declare_publisher, is_matching, reply
 from protocol.codec import encode
@@ -81,8 +82,6 @@ log = logging.getLogger(__name__)
 
 SOFTWARE_VERSION = "cvis-rsu/0.1"
 _Queryable = zenoh.Queryable[zenoh.Handler[zenoh.Query]]
-_LOG_FIRST = 20
-"""Each kind of rejected input is logged at WARNING this many times, then at DEBUG (the counters keep counting)."""
 
 
 class DaemonError(RuntimeError):
@@ -144,7 +143,7 @@ class RsuDaemon:
         ), 0)
         self._ids = IdConflictCheck("rsu", self.rsu_id, settings.id_check_s, status_key("rsu", self.rsu_id))
         self._held: dict[str, deque[_Held]] = {loop: deque() for loop in loops}
-        self._logged: dict[str, int] = {}
+        self._log_budget = LogBudget()  # rejected inputs: the first 20 of a kind every 10 min at WARNING
         self._link_up = False
         self._settle_until_ns = 0
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -159,11 +158,8 @@ class RsuDaemon:
         return seq
 
     def _warn(self, code: str, message: str) -> None:
-        n = self._logged.get(code, 0) + 1
-        self._logged[code] = n
-        level = logging.WARNING if n <= _LOG_FIRST else logging.DEBUG
-        suffix = f" (further {code} logged at debug level)" if n == _LOG_FIRST else ""
-        log.log(level, "%s [%s]%s", message, code, suffix)
+        level, text = self._log_budget.line(code, message, time.monotonic_ns())
+        log.log(level, "%s", text)
 
     def _count(self, name: str, n: int = 1) -> None:
         self.counters[name] = self.counters.get(name, 0) + n
