@@ -16,7 +16,8 @@ On the network, for RSU ``R``:
   hygiene rule --, ``merged_chatter``, ``detector_faults``, ``calibrations_held`` (had to wait: no router,
   settling, nobody listening, a publish error; not a burst sent at once) / ``_expired``,
   ``queue_overflow``, ...), flags (``stuck_on``,
-  ``silent`` and per loop ``stuck_on_<loop>``, ``silent_<loop>``; ``no_router``, ``settling``, ``holding``,
+  ``silent``, ``chattering`` and per loop ``stuck_on_<loop>``, ``silent_<loop>``, ``chattering_<loop>``;
+  ``no_router``, ``settling``, ``holding``,
   ``source_done``, ``id_conflict``) and uptime.
 
 Two RSUs started with one ID would publish every calibration of its loops twice, under one sender: every
@@ -133,6 +134,7 @@ class RsuDaemon:
             debounce_ns=round(h.debounce_ms * 1e6), stuck_on_ns=round(h.stuck_on_s * 1e9),
             silent_ns=round(h.silent_s * 1e9), silent_abs_ns=None if h.silent_abs_s is None else round(
                 h.silent_abs_s * 1e9), max_skew_ns=round(h.max_skew_s * 1e9),
+            chatter_fault_count=h.chatter_fault_count, chatter_window_ns=round(h.chatter_window_s * 1e9),
         ), self.rsu_id, loops, start_ns)
         self._seq = start_ns // 1000
         self.counters: dict[str, int] = dict.fromkeys((

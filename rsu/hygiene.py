@@ -24,7 +24,11 @@ Faults (per loop, set and cleared on transitions, each transition a counted ``de
   next actuation with a normal (or unknown) occupancy;
 * ``silent`` -- no actuation for ``silent_ns`` while another owned loop had one within ``silent_ns`` (a dead loop
   among live ones), or for ``silent_abs_ns`` whatever the others do (when set); the daemon's start counts as
-  activity. Cleared by the loop's next actuation.
+  activity. Cleared by the loop's next actuation;
+* ``chattering`` -- ``chatter_fault_count`` or more bounces merged (rule 6) within ``chatter_window_ns``: a loop
+  that flickers (a loose lead, crosstalk from a neighbouring loop) rather than a trailer's occasional bounce; its
+  flicker may also pass the debounce and give calibrations of no vehicle. Cleared (by :meth:`Hygiene.check`) once
+  the last window holds fewer than half as many (hysteresis: a rate near the limit does not flap).
 
 Faults never reject an actuation: a stuck or silent loop's next actuation is still a vehicle.
 """
@@ -32,6 +36,7 @@ Faults never reject an actuation: a stuck or silent loop's next actuation is sti
 from __future__ import annotations
 
 import re
+from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -60,20 +65,25 @@ class Reason(StrEnum):
 class Fault(StrEnum):
     STUCK_ON = "stuck_on"
     SILENT = "silent"
+    CHATTERING = "chattering"
 
 
 @dataclass(frozen=True, slots=True)
 class HygieneConfig:
-    """Thresholds, ns. ``silent_abs_ns`` None: no absolute silence limit."""
+    """Thresholds, ns. ``silent_abs_ns`` None: no absolute silence limit. ``chatter_fault_count`` 0: no
+    ``chattering`` fault."""
 
     debounce_ns: int = 20_000_000
     stuck_on_ns: int = 120_000_000_000
     silent_ns: int = 600_000_000_000
     silent_abs_ns: int | None = None
     max_skew_ns: int = 2_000_000_000
+    chatter_fault_count: int = 10
+    chatter_window_ns: int = 60_000_000_000
 
     def __post_init__(self) -> None:
-        for name in ("debounce_ns", "stuck_on_ns", "silent_ns", "max_skew_ns"):
+        for name in ("debounce_ns", "stuck_on_ns", "silent_ns", "max_skew_ns", "chatter_fault_count",
+                     "chatter_window_ns"):
             if getattr(self, name) < 0:
                 raise ValueError(f"HygieneConfig.{name} must be >= 0, got {getattr(self, name)}")
 
@@ -108,6 +118,8 @@ class _Loop:
     offs_seen: bool = False
     """The feed has given this loop an off time: an actuation left without one is an open occupancy."""
     faults: set[Fault] = field(default_factory=set)
+    bounces_ns: deque[int] = field(default_factory=deque)
+    """On times of the merged bounces within the chatter window."""
 
 
 def _occupancy_ns(act: LoopActuation) -> int | None:
@@ -201,6 +213,7 @@ class Hygiene:
         if ref_ns is not None and 0 <= act.on_time_ns - ref_ns <= self.config.debounce_ns:
             st.last_on_ns = act.on_time_ns
             st.last_off_ns = max(st.last_off_ns or ref_ns, act.off_time_ns or act.on_time_ns)
+            changes += self._bounce(act, st)
             return self._reject(Reason.CHATTER, f"{where}: {(act.on_time_ns - ref_ns) / 1e6:.1f} ms after the "
                                 f"previous one (debounce {self.config.debounce_ns / 1e6:g} ms): merged", changes)
         st.last_on_ns = act.on_time_ns
@@ -228,6 +241,20 @@ class Hygiene:
         change = self._set(st, act.loop_id, Fault.SILENT, False, act.on_time_ns, "actuated again")
         return (change,) if change is not None else ()
 
+    def _bounce(self, act: LoopActuation, st: _Loop) -> tuple[FaultChange, ...]:
+        cfg = self.config
+        if cfg.chatter_fault_count <= 0:
+            return ()
+        st.bounces_ns.append(act.on_time_ns)
+        while st.bounces_ns and act.on_time_ns - st.bounces_ns[0] > cfg.chatter_window_ns:
+            st.bounces_ns.popleft()
+        if len(st.bounces_ns) < cfg.chatter_fault_count:
+            return ()
+        change = self._set(st, act.loop_id, Fault.CHATTERING, True, act.on_time_ns,
+                           f"{len(st.bounces_ns)} bounces merged within {cfg.chatter_window_ns / 1e9:g} s "
+                           f"(limit {cfg.chatter_fault_count})")
+        return (change,) if change is not None else ()
+
     def _occupancy_faults(self, act: LoopActuation, st: _Loop) -> tuple[FaultChange, ...]:
         occ_ns = _occupancy_ns(act)
         feed_says = LoopFault.STUCK_ON.value in act.faults
@@ -241,11 +268,18 @@ class Hygiene:
         return (change,) if change is not None else ()
 
     def check(self, now_ns: int) -> list[FaultChange]:
-        """Find loops that went silent, or stay occupied with no off time, by ``now_ns`` (UTC ns); returns the fault
-        changes (to log)."""
+        """Find loops that went silent, or stay occupied with no off time, or stopped chattering, by ``now_ns`` (UTC
+        ns); returns the fault changes (to log)."""
         cfg = self.config
         out: list[FaultChange] = []
         for loop_id, st in self._loops.items():
+            while st.bounces_ns and now_ns - st.bounces_ns[0] > cfg.chatter_window_ns:
+                st.bounces_ns.popleft()
+            if Fault.CHATTERING in st.faults and 2 * len(st.bounces_ns) < cfg.chatter_fault_count:
+                change = self._set(st, loop_id, Fault.CHATTERING, False, now_ns,
+                                   f"{len(st.bounces_ns)} bounce(s) in the last {cfg.chatter_window_ns / 1e9:g} s")
+                if change is not None:
+                    out.append(change)
             if (st.offs_seen and st.last_on_ns is not None and st.last_off_ns is None
                     and now_ns - st.last_on_ns > cfg.stuck_on_ns):
                 change = self._set(st, loop_id, Fault.STUCK_ON, True, now_ns,

@@ -104,6 +104,10 @@ class HygieneSettings(_Group):
                                        description="no actuation this long, whatever others do")
     max_skew_s: float = Field(default=2.0, gt=0.0, le=DAY_S,
                               description="reject on times farther than this from the clock")
+    chatter_fault_count: int = Field(default=10, ge=0, le=1_000_000,
+                                     description="this many bounces merged within chatter_window_s: fault "
+                                     "chattering (0: never)")
+    chatter_window_s: float = Field(default=60.0, gt=0.0, le=DAY_S, description="the window of chatter_fault_count")
 
 
 class DeliverySettings(_Group):

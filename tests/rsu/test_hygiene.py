@@ -87,6 +87,38 @@ def test_duplicates_out_of_order_and_off_updates() -> None:
         1, 2, 1, 2)
 
 
+def test_a_flickering_loop_is_chattering_until_a_window_passes_with_fewer_bounces() -> None:
+    h = hygiene(debounce_ns=20 * MS, chatter_fault_count=4, chatter_window_ns=10 * S, max_skew_ns=100 * S)
+    changes = []
+    for k in range(6):  # a vehicle every 2 s, each with a bounce 10 ms after its off
+        on = T0 + k * 2 * S
+        assert h.admit(act("L1", on, on + 100 * MS), on).accepted
+        bounce = h.admit(act("L1", on + 110 * MS, on + 150 * MS), on + 110 * MS)
+        assert bounce.reason is Reason.CHATTER
+        changes += [(c.loop_id, c.fault, c.active) for c in bounce.faults]
+    assert changes == [("L1", Fault.CHATTERING, True)]  # at the fourth bounce within 10 s, once
+    assert h.faults() == {"L1": ("chattering",)} and "chattering" in h.flags()
+    assert h.check(T0 + 15 * S) == []  # 3 bounces in the last 10 s (6.1, 8.1, 10.1 s): not below half of 4
+    assert h.check(T0 + 17 * S) == []  # 2 (8.1, 10.1 s)
+    cleared = h.check(T0 + 19 * S)  # 1 (10.1 s)
+    assert [(c.fault, c.active) for c in cleared] == [(Fault.CHATTERING, False)]
+    assert "1 bounce(s) in the last 10 s" in cleared[0].message and h.faults() == {}
+    assert h.counters["detector_faults"] == 1 and h.counters["merged_chatter"] == 6
+
+
+def test_occasional_bounces_are_no_fault_and_zero_disables_it() -> None:
+    h = hygiene(debounce_ns=20 * MS, chatter_fault_count=3, chatter_window_ns=10 * S, max_skew_ns=100 * S)
+    for k in range(10):  # one bounce every 6 s: never 3 in 10 s
+        on = T0 + k * 6 * S
+        h.admit(act("L1", on, on + 100 * MS), on)
+        assert h.admit(act("L1", on + 110 * MS), on + 110 * MS).faults == ()
+    off = hygiene(debounce_ns=20 * MS, chatter_fault_count=0)
+    for k in range(50):
+        on = T0 + k * 25 * MS  # on again 15 ms after each off: all bounces of the first
+        assert off.admit(act("L1", on, on + 10 * MS), on).faults == ()
+    assert off.faults() == {} and off.counters["merged_chatter"] > 0
+
+
 def test_stuck_on_is_flagged_and_cleared() -> None:
     h = hygiene(stuck_on_ns=60 * S, max_skew_ns=10 * S)
     v = h.admit(act("L2", T0, T0 + 90 * S), T0)
