@@ -54,7 +54,7 @@ from road_db.summary import headline
 from road_db.validate import validate
 from rsu.calibration import build_calibration
 
-console = Console(stderr=False)
+console = Console(stderr=False, width=None if sys.stdout.isatty() else 160)  # a log file gets unfolded tables
 
 RAV4_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "comma2k19-rav4-i280"
 
@@ -272,7 +272,7 @@ def run_system_stage(index: RoadIndex, road_db_path: Path, out: Path | None, dur
                     system.check_alive()
                     state.latest = dict(col.latest)
                     state.received = len(col.reports)
-                    live.update(Group(positions_table(state, time.time_ns()), Text(
+                    live.update(Group(positions_table(state, time.time_ns(), console.width), Text(
                         f"sim {max(system.sim_s(), 0.0):5.1f} / {end_s:.0f} s   reports {len(col.reports)}   "
                         f"calibrations {len(col.calibrations)}   (Ctrl-C: stop and summarise)", style="dim")))
             if stop.is_set():
