@@ -1,4 +1,5 @@
-"""A daemon subprocess under test: its stderr read by a thread (so a full pipe never blocks it)."""
+"""A daemon subprocess under test: its stderr read by a thread (so a full pipe never blocks it); the heartbeats of
+the daemons answering for one ID."""
 
 from __future__ import annotations
 
@@ -7,6 +8,12 @@ import subprocess
 import threading
 import time
 from dataclasses import dataclass, field
+
+import zenoh
+
+from protocol.codec import decode_heartbeat
+from protocol.keys import status_key
+from protocol.status import Heartbeat
 
 
 @dataclass
@@ -55,3 +62,13 @@ class Proc:
     def kill(self) -> None:
         if self.popen.poll() is None:
             self.popen.kill()
+
+
+def heartbeats(session: zenoh.Session, role: str, daemon_id: str) -> list[tuple[str, Heartbeat]]:
+    """Every daemon answering for ``role`` / ``daemon_id`` (consolidation off: two with one ID both answer), each
+    with its session's zenoh id."""
+    out = []
+    for rep in session.get(status_key(role, daemon_id), consolidation=zenoh.ConsolidationMode.NONE, timeout=1.0):
+        if rep.ok is not None and rep.replier_id is not None:
+            out.append((str(rep.replier_id.zid), decode_heartbeat(rep.ok.payload.to_bytes())))
+    return out

@@ -6,20 +6,9 @@ import time
 
 import zenoh
 
-from protocol.codec import decode_heartbeat
-from protocol.keys import status_key
-from protocol.status import Heartbeat
 from tests.conftest import free_tcp_port
 from tests.obu.test_daemon import client_config, start, start_router
-from tests.processes import Proc
-
-
-def _heartbeats(session: zenoh.Session, vehicle_id: str) -> list[tuple[str, Heartbeat]]:
-    out = []
-    for rep in session.get(status_key("obu", vehicle_id), consolidation=zenoh.ConsolidationMode.NONE, timeout=1.0):
-        if rep.ok is not None and rep.replier_id is not None:
-            out.append((str(rep.replier_id.zid), decode_heartbeat(rep.ok.payload.to_bytes())))
-    return out
+from tests.processes import Proc, heartbeats
 
 
 def test_two_obus_with_one_vehicle_id_both_flag_it_and_a_third_vehicle_does_not() -> None:
@@ -35,14 +24,14 @@ def test_two_obus_with_one_vehicle_id_both_flag_it_and_a_third_vehicle_does_not(
                                f"obu {vehicle_id} running", env=env))
         with zenoh.open(client_config(endpoint)) as session:
             deadline = time.monotonic() + 20
-            while not (len(beats := _heartbeats(session, "car7")) == 2
+            while not (len(beats := heartbeats(session, "obu", "car7")) == 2
                        and all("id_conflict" in hb.flags for _, hb in beats)):
                 assert time.monotonic() < deadline, beats
                 time.sleep(0.2)
             assert all(hb.counters["id_conflict_replies"] >= 1 for _, hb in beats)
             for proc in procs[:2]:
                 proc.wait_for("another daemon answers as obu 'car7'")
-            (_, other), = _heartbeats(session, "car8")
+            (_, other), = heartbeats(session, "obu", "car8")
             assert "id_conflict" not in other.flags and other.counters["id_conflict_replies"] == 0
     finally:
         for proc in procs:

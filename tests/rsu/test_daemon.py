@@ -45,7 +45,7 @@ from rsu.detector_files import SourcedActuation
 from rsu.settings import SettingsError, load_settings
 from rsu.sources import ReplaySource
 from tests.conftest import REPO, free_tcp_port
-from tests.processes import Proc
+from tests.processes import Proc, heartbeats
 from tests.rsu.test_sources import make_sumo_world, start_sumo
 
 MS = 1_000_000
@@ -305,12 +305,7 @@ def test_signals_stop_the_daemon_cleanly_and_quickly(sig: int) -> None:
 
 
 def _heartbeats(session: zenoh.Session) -> list[tuple[str, Heartbeat]]:
-    """Every RSU answering for RSU's ID (consolidation off), with its session's zenoh id."""
-    out = []
-    for rep in session.get(status_key("rsu", RSU), consolidation=zenoh.ConsolidationMode.NONE, timeout=1.0):
-        if rep.ok is not None and rep.replier_id is not None:
-            out.append((str(rep.replier_id.zid), decode_heartbeat(rep.ok.payload.to_bytes())))
-    return out
+    return heartbeats(session, "rsu", RSU)
 
 
 def test_two_rsus_with_one_id_both_raise_id_conflict_until_one_stops() -> None:
