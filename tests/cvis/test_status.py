@@ -11,7 +11,7 @@ from protocol import keys
 from protocol.codec import encode
 from protocol.status import Heartbeat
 from tests.conftest import REPO, free_tcp_port
-from tests.rsu.test_daemon import start_router, start_rsu
+from tests.rsu.daemon_procs import start_router, start_rsu
 
 
 def _beat(role: str, daemon_id: str, flags: tuple[str, ...] = ()) -> bytes:
