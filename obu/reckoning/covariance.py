@@ -41,7 +41,7 @@ _Q_FLAT = np.array([r * N_STATE + c for r, c in (
 
 
 _EYE = np.eye(N_STATE)  # copied, not rebuilt: np.eye costs 5x a copy
-_ZEROS = np.zeros(N_STATE * N_STATE)
+_ZEROS = np.zeros((N_STATE, N_STATE))  # filled by put (flat indices)
 
 
 def _jacobian(dx_m: float, dy_m: float, speed_scale: float, a_s: float, a_b: float, a_k: float, a_bg: float,
@@ -50,14 +50,14 @@ def _jacobian(dx_m: float, dy_m: float, speed_scale: float, a_s: float, a_b: flo
     f = _EYE.copy()
     px, py = -dy_m, dx_m  # perp(d): derivative of the end position w.r.t. the start heading
     inv_s = 1.0 / speed_scale
-    f.flat[_F_FLAT] = (
+    f.put(_F_FLAT, (
         lane_decay, px, py,
         dx_m * inv_s + 0.5 * px * a_s, dy_m * inv_s + 0.5 * py * a_s,
         0.5 * px * a_b, 0.5 * py * a_b,
         0.5 * px * a_k, 0.5 * py * a_k,
         0.5 * px * a_bg, 0.5 * py * a_bg,
         a_s, a_b, a_k, a_bg,
-    )  # fmt: skip
+    ))  # fmt: skip
     return f
 
 
@@ -75,7 +75,6 @@ def _pose_noise(heading_mid_rad: float, var_along_m2: float, var_across_m2: floa
 
 def propagate_block(
     p: FloatArray,
-    *,
     dx_m: float,
     dy_m: float,
     heading_mid_rad: float,
@@ -88,8 +87,9 @@ def propagate_block(
     var_across_m2: float,
     var_heading_rad2: float,
     dist_m: float,
-    q_params: tuple[float, float, float, float],
     lane_decay: float = 1.0,
+    *,
+    q_params: tuple[float, float, float, float],
     lane_q: float = 0.0,
 ) -> FloatArray:
     """Return F P F' + Q for one block (see the module docstring); ``q_params`` are the parameter variances added,
@@ -98,13 +98,12 @@ def propagate_block(
     qxx, qyy, qxy, qxh, qyh, qhh = _pose_noise(heading_mid_rad, var_along_m2, var_across_m2, var_heading_rad2, dist_m)
     q = _ZEROS.copy()
     q.put(_Q_FLAT, (qxx, qyy, qxy, qxy, qxh, qxh, qyh, qyh, qhh, *q_params, lane_q))  # cheaper than a fancy +=
-    out: FloatArray = f @ p @ f.T + q.reshape(N_STATE, N_STATE)  # the other entries add 0.0: bit-identical
+    out: FloatArray = f @ p @ f.T + q  # the other entries add 0.0: bit-identical
     return out
 
 
 def propagate_block_pose(
     p: FloatArray,
-    *,
     dx_m: float,
     dy_m: float,
     heading_mid_rad: float,

@@ -188,54 +188,64 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
         if not self._have_inputs:  # first sample after a fix that started the time line: hold its inputs
             self._pv, self._pd, self._pg = v, d, (yr if yr is not None else 0.0)
             self._have_inputs = True
-        gap = flags & FLAG_GAP or t - self._t_ns > self._max_dt_ns
-        dt = (t - self._t_ns) * 1e-9
+        dt_ns = t - self._t_ns
+        gap = flags & FLAG_GAP or dt_ns > self._max_dt_ns
+        f = self.config.gap_noise_factor if gap else 1.0  # noise factor (its exact products by 1.0 left out below)
+        dt = dt_ns * 1e-9
         vm = 0.5 * (self._pv + v)
         s = self._s
         vt = s * vm
         ds = vt * dt
+        ads = abs(ds)
         mode = self._mode
+        # heading variance of this interval: per metre with the steering, per second with the gyro
         if mode == _MODE_STEERING or yr is None:
-            den = self._L + self._k * vt * vt
+            el, kvv = self._L, self._k * vt * vt
+            den = el + kvv
             tn = math.tan(0.5 * (self._pd + d) - self._b)
             dth = tn / den * ds
             self._ab -= (1.0 + tn * tn) / den * ds
             self._ak -= dth * vt * vt / den
-            self._as += dth * (self._L - self._k * vt * vt) / (den * s)
-            steer = True
+            self._as += dth * (el - kvv) / (den * s)
+            self._bvh += self._qh_steer * ads * f if gap else self._qh_steer * ads
         elif mode == _MODE_GYRO:
             gm = 0.5 * (self._pg + yr)
             dth = (gm - self._bg) * dt
             self._abg -= dt
             self._pg = yr
-            steer = False
+            self._bvh += self._qh_gyro * dt * f if gap else self._qh_gyro * dt
         else:  # fused: blend of both increments (weight w on the steering), their difference accumulated
             gm = 0.5 * (self._pg + yr)
             dth_g = (gm - self._bg) * dt
-            den = self._L + self._k * vt * vt
+            el, kvv = self._L, self._k * vt * vt
+            den = el + kvv
             tn = math.tan(0.5 * (self._pd + d) - self._b)
             dth_st = tn / den * ds
-            yb = (1.0 + tn * tn) / den * ds
-            yk = dth_st * vt * vt / den
-            ys = dth_st * (self._L - self._k * vt * vt) / (den * s)
             dth = dth_g + self._w * (dth_st - dth_g)
-            # the blend's sensitivities (w times these, and -(1 - w) dt on the bias) are summed in _block_motion:
-            # w is constant within a block
+            # the blend's sensitivities (w times these, and -(1 - w) dt on the bias) and its white heading noise
+            # (w^2 q_steer ds + (1 - w)^2 q_gyro dt) are summed in _block_motion: w is constant within a block
             self._gsum += gm * dt
             self._ysum += dth_st
-            self._yb -= yb
-            self._yk -= yk
-            self._ys += ys
+            self._yb -= (1.0 + tn * tn) / den * ds
+            self._yk -= dth_st * vt * vt / den
+            self._ys += dth_st * (el - kvv) / (den * s)
             self._bdtg += dt
             self._pg = yr
-            steer = False
+            if gap:
+                self._bqs += self._qh_steer * ads * f
+                self._bqg += self._qh_gyro * dt * f
+            else:
+                self._bqs += self._qh_steer * ads
+                self._bqg += self._qh_gyro * dt
         half = 0.5 * dth
         if -1e-3 < half < 1e-3:
             h2 = half * half
             chord = ds * (1.0 - h2 / 6.0 + h2 * h2 / 120.0)
         else:
             chord = ds * math.sin(half) / half
-        hm = self._h + half - self._kr * vt * dth / dt  # rear-axle side slip: K_r * a_y to the outside
+        hm = self._h + half
+        if self._kr:  # rear-axle side slip: K_r * a_y to the outside
+            hm -= self._kr * vt * dth / dt
         self._x += chord * math.cos(hm)
         self._y += chord * math.sin(hm)
         self._h += dth
@@ -250,21 +260,11 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
         self._bdt2 += dt * dt
         if gap:
             self.counters["gaps"] += 1
-            f = self.config.gap_noise_factor
-            self._bdeff += abs(ds) * f
+            self._bdeff += ads * f
             self._bteff += dt * f
         else:
-            f = 1.0
-            self._bdeff += abs(ds)
+            self._bdeff += ads
             self._bteff += dt
-        # heading variance of this interval: per metre with the steering, per second with the gyro
-        if steer:
-            self._bvh += self._qh_steer * abs(ds) * f
-        elif mode == _MODE_GYRO:
-            self._bvh += self._qh_gyro * dt * f
-        else:  # white parts of the blend, w^2 q_steer ds + (1 - w)^2 q_gyro dt: summed in _block_motion
-            self._bqs += self._qh_steer * abs(ds) * f
-            self._bqg += self._qh_gyro * dt * f
         if self._n >= self._block_n:
             self._flush()
 
@@ -283,16 +283,16 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
         decay = math.exp(-self._bdt / self._wl_tau)
         return decay, self._wl_sigma**2 * (1.0 - decay * decay)
 
-    def _block_cov(self) -> np.ndarray:
-        """P propagated over the pending block (not committed)."""
+    def _block_cov(self, lane: tuple[float, float] | None = None) -> np.ndarray:
+        """P propagated over the pending block (not committed); ``lane``: :meth:`_lane_decay`'s, when known."""
         if self._n == 0:
             return self._p
         cfg = self.config
-        lane_decay, lane_q = self._lane_decay()
+        lane_decay, lane_q = self._lane_decay() if lane is None else lane
         d_eff, t_eff = self._bdeff, self._bteff
         return cv.propagate_block(
             self._p,
-            **self._block_motion(lane_decay),
+            *self._block_motion(lane_decay),
             q_params=(
                 cfg.speed_scale_rw_per_m * d_eff,
                 cfg.steering_offset_rw_rad2pm * d_eff,
@@ -302,39 +302,41 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
             lane_q=lane_q,
         )
 
-    def _block_motion(self, lane_decay: float) -> dict[str, float]:
-        """The pending block's motion and pose noise: the arguments of :func:`covariance.propagate_block_pose`."""
+    def _block_motion(self, lane_decay: float) -> tuple[float, ...]:
+        """The pending block's motion and pose noise: the arguments of :func:`covariance.propagate_block_pose`
+        (``dx_m`` .. ``lane_decay``, in its order)."""
         cfg = self.config
         d_eff = self._bdeff
         scale_eff = d_eff / abs(self._bds) if self._bds else 1.0
         var_along = cfg.along_noise_m2pm * d_eff + (cfg.speed_noise_mps * self._s) ** 2 * self._bdt2 * scale_eff
         w = self._w  # the fused samples' sums (all 0.0 in the other modes: the sums below add 0.0 there)
-        return {
-            "dx_m": self._x - self._bx0,
-            "dy_m": self._y - self._by0,
-            "heading_mid_rad": 0.5 * (self._h + self._bh0),
-            "speed_scale": self._s,
-            "a_s": self._as + w * self._ys,
-            "a_b": self._ab + w * self._yb,
-            "a_k": self._ak + w * self._yk,
-            "a_bg": self._abg - (1.0 - w) * self._bdtg,
-            "var_along_m2": var_along,
-            "var_across_m2": cfg.across_noise_m2pm * d_eff,
-            "var_heading_rad2": self._bvh + w * w * self._bqs + (1.0 - w) * (1.0 - w) * self._bqg,
-            "dist_m": self._bds,
-            "lane_decay": lane_decay,
-        }
+        return (
+            self._x - self._bx0,
+            self._y - self._by0,
+            0.5 * (self._h + self._bh0),
+            self._s,
+            self._as + w * self._ys,
+            self._ab + w * self._yb,
+            self._ak + w * self._yk,
+            self._abg - (1.0 - w) * self._bdtg,
+            var_along,
+            cfg.across_noise_m2pm * d_eff,
+            self._bvh + w * w * self._bqs + (1.0 - w) * (1.0 - w) * self._bqg,
+            self._bds,
+            lane_decay,
+        )
 
     def _pose_cov(self) -> tuple[float, ...]:
         """The ``[x, y, heading]`` block of :meth:`_block_cov`, row-major, without propagating the rest."""
         if self._n == 0:
             return tuple(self._p[0:3, 0:3].ravel().tolist())
-        return cv.propagate_block_pose(self._p, **self._block_motion(self._lane_decay()[0]))
+        return cv.propagate_block_pose(self._p, *self._block_motion(self._lane_decay()[0]))
 
     def _flush(self) -> None:
         if self._n:
-            self._p = self._block_cov()
-            self._wl *= self._lane_decay()[0]
+            lane = self._lane_decay()
+            self._p = self._block_cov(lane)
+            self._wl *= lane[0]
             if self._mode == _MODE_FUSED and self._bdtg > 0.0:
                 self._gyro_consistency_update()
             self._reset_block()
@@ -432,10 +434,11 @@ class Reckoner(HistoryMixin, PoseMixin, FusedMixin):
         # rear = fix - lever * (cos h, sin h): d rear / d h = lever * (sin h, -cos h)
         j = np.array([[c, -s, self._lever * s], [s, c, -self._lever * c], [0.0, 0.0, 1.0]])
         r = np.diag([fix.sigma_along_m**2, fix.sigma_across_m**2, fix.sigma_heading_rad**2])
-        p = self._p
+        p = self._p.copy()  # never changed in place: the checkpoints share it (history.py)
         p[0:3, :] = 0.0
         p[:, 0:3] = 0.0
         p[0:3, 0:3] = j @ r @ j.T
+        self._p = p
         self._initialised = True
 
     # ------------------------------------------------------------------ outputs

@@ -6,7 +6,8 @@ yaw_rate_rps | None, flags)`` tuples, a checkpoint of the filter (the attributes
 covariance) at every block end, and the pose measurements applied in that span. A loop fix at a past actuation
 time restores the last checkpoint at or before it, re-integrates the stored inputs up to that time (the last
 interval split by linear interpolation of the inputs), is applied, and the later inputs are replayed with the pose
-measurements re-applied at their times (:meth:`HistoryMixin._replay_after`).
+measurements re-applied at their times (:meth:`HistoryMixin._replay_after`). A checkpoint holds the covariance
+array itself, not a copy: the reckoner never changes a covariance array in place (every update makes a new one).
 """
 
 from __future__ import annotations
@@ -69,16 +70,18 @@ class HistoryMixin:
         return len(self._hist)
 
     def _snapshot(self) -> Snapshot:
-        return (_GET_SNAP(self), self._p.copy())
+        p = self._p  # shared, not copied: P is never changed in place (each update makes a new array) ...
+        p.flags.writeable = False  # ... and an update that tried would raise here rather than alter checkpoints
+        return (_GET_SNAP(self), p)
 
     def _restore(self, snap: Snapshot) -> None:
         for f, val in zip(SNAP_FIELDS, snap[0], strict=True):
             setattr(self, f, val)
-        self._p = snap[1].copy()
+        self._p = snap[1]
         self._state_cache = None
 
     def _checkpoint(self) -> None:
-        self._state_cache = None  # the covariance may have changed in place (see Reckoner.state)
+        self._state_cache = None  # the covariance may have changed (see Reckoner.state)
         ck = self._ckpts
         if ck and ck[-1][0][I_T_NS] == self._t_ns:
             ck.pop()

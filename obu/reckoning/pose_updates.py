@@ -99,11 +99,12 @@ class PoseMixin:
         self._x, self._y, self._h = x_m, y_m, heading_rad
         c, s = math.cos(heading_rad), math.sin(heading_rad)
         rot = np.array([[c, -s], [s, c]])
-        p = self._p
+        p = self._p.copy()  # never changed in place: the checkpoints share it (history.py)
         p[0:3, :] = 0.0
         p[:, 0:3] = 0.0
         p[0:2, 0:2] = rot @ np.diag([sigma_along_m**2, sigma_across_m**2]) @ rot.T
         p[cv.IH, cv.IH] = sigma_heading_rad**2
+        self._p = p
         self._initialised = True
         self._reset_block()
         self._checkpoint()
@@ -116,9 +117,11 @@ class PoseMixin:
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"Reckoner.add_pose_noise: {name} must be finite and >= 0, got {value!r}")
         self._flush()
-        self._p[cv.IX, cv.IX] += sigma_xy_m**2
-        self._p[cv.IY, cv.IY] += sigma_xy_m**2
-        self._p[cv.IH, cv.IH] += sigma_heading_rad**2
+        p = self._p.copy()  # never changed in place: the checkpoints share it (history.py)
+        p[cv.IX, cv.IX] += sigma_xy_m**2
+        p[cv.IY, cv.IY] += sigma_xy_m**2
+        p[cv.IH, cv.IH] += sigma_heading_rad**2
+        self._p = p
         self._checkpoint()
 
     def _check_now(self, where: str, t_ns: int, x_m: float, y_m: float, direction_rad: float) -> None:

@@ -455,3 +455,41 @@ def test_memoised_past_states_equal_a_fresh_replay_through_samples_pose_updates_
             assert res.status is FixStatus.REJECTED_GATE
             hits += check()
     assert hits > 20  # the memo was used
+
+
+@pytest.mark.parametrize("yaw_source", [YawSource.STEERING, YawSource.FUSED])
+def test_checkpoints_share_the_covariance_and_no_change_of_the_filter_alters_theirs(yaw_source: YawSource) -> None:
+    """A checkpoint holds the covariance array itself (no copy): every change (blocks, the gyro-consistency update,
+    the first fix and later ones, pose noise, pose and lane-keeping updates, a start pose) must make a new array."""
+    rk = Reckoner(GEOM, ReckonerConfig(yaw_source=yaw_source))
+    saved: dict[int, tuple[np.ndarray, bytes]] = {}  # id of a checkpoint's array -> it (kept alive), its bytes then
+
+    def check() -> None:
+        for _, p in rk._ckpts:
+            assert saved.setdefault(id(p), (p, p.tobytes()))[1] == p.tobytes()
+
+    for i, s in enumerate(straight_samples(6.0, steering_rad=math.radians(10.0), yaw_rate_rps=0.01)):
+        rk.step(s)
+        check()
+        if i >= 40 and not rk.initialised and rk._n == 0:  # the first fix, now, at a block end: initialises
+            assert rk.apply_fix(straight_fix(s.t_ns, 15.0)).applied
+        elif i == 80:
+            rk.add_pose_noise(sigma_xy_m=0.3, sigma_heading_rad=0.01)
+            check()
+            rk.add_pose_noise(sigma_xy_m=0.3)  # on the covariance just checkpointed
+        elif i in (120, 160):
+            st = rk.state()
+            assert st is not None
+            bx, by = st.front_bumper_xy(GEOM)
+            rk.update_pose(s.t_ns, bx + 0.2, by, st.heading_rad, sigma_across_m=0.3)
+            check()
+            rk.update_lane_keeping(s.t_ns, bx, by - 0.1, st.heading_rad, sigma_m=0.2, offset_sigma_m=0.3,
+                                   offset_corr_s=5.0, restart=i == 120)
+        elif i == 200:
+            rk.add_pose_noise(sigma_xy_m=0.1)
+            check()
+            rk.set_pose(1.0, 2.0, 0.3, sigma_along_m=0.5, sigma_across_m=0.2, sigma_heading_rad=0.01)
+        elif i == 240:
+            assert rk.apply_fix(straight_fix(s.t_ns - 300_000_000, 15.0)).status is not FixStatus.REJECTED_TOO_OLD
+        check()
+    assert len(saved) > 10
