@@ -44,12 +44,18 @@ from tests.rsu.test_sources import make_sumo_world, start_sumo
 # --- file replay in real time ------------------------------------------------------------------------------------
 
 
-def test_jsonl_replay_in_real_time(tmp_path: Path) -> None:
+def _jsonl_of(tmp_path: Path, offsets_ms: list[int]) -> tuple[list[LoopActuation], Path]:
+    """A JSONL file of one actuation on each of the first loops, ``offsets_ms`` apart in file time."""
     t_file = 1_500_000_000_000_000_000
-    offsets_ms = [0, 250, 400, 1000]
     acts = [actuation(MY_LOOPS[i], t_file + off * MS) for i, off in enumerate(offsets_ms)]
     path = tmp_path / "acts.jsonl"
     write_jsonl(path, acts)
+    return acts, path
+
+
+def test_jsonl_replay_in_real_time(tmp_path: Path) -> None:
+    offsets_ms = [0, 250, 400, 1000]
+    acts, path = _jsonl_of(tmp_path, offsets_ms)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     router = start_router(endpoint)
     try:
@@ -154,11 +160,8 @@ def test_an_actuation_that_gives_no_valid_calibration_is_counted_and_dropped(
 def test_router_restart_mid_run_loses_nothing(tmp_path: Path) -> None:
     """Kill the router, start a new one on the same port: calibrations of actuations during the outage are held and
     delivered once the router and the subscriber are back; the status queryable answers again."""
-    t_file = 1_500_000_000_000_000_000
     offsets_ms = [0, 1_200, 1_700, 5_000]  # the router is down from 0.5 s to ~3 s after the epoch
-    acts = [actuation(MY_LOOPS[i], t_file + off * MS) for i, off in enumerate(offsets_ms)]
-    path = tmp_path / "acts.jsonl"
-    write_jsonl(path, acts)
+    acts, path = _jsonl_of(tmp_path, offsets_ms)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     router = start_router(endpoint)
     try:
