@@ -11,7 +11,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any
+from typing import Any, Literal
 
 import zenoh
 
@@ -53,9 +53,17 @@ def _call(entity: Any, method: str) -> None:
     getattr(entity, method)()
 
 
-def client_config(endpoint: str) -> zenoh.Config:
-    """A client of ``endpoint`` that retries its router every 100-500 ms (so it is back soon after a restart)."""
-    conf = zenoh_config(ZenohSettings(mode="client", connect=[endpoint]))
+PEER_LISTEN = "tcp/127.0.0.1:0"
+"""Where a load test's peers listen (any free loopback port: the router's gossip tells the others)."""
+
+
+def client_config(endpoint: str, mode: Literal["client", "peer"] = "client") -> zenoh.Config:
+    """A client of ``endpoint`` that retries its router every 100-500 ms (so it is back soon after a restart).
+
+    ``mode="peer"``: a peer instead, listening on a free loopback port (:data:`PEER_LISTEN`) and connecting to
+    ``endpoint``; through the router's gossip it finds the other peers and connects to each directly, so data
+    between peers takes no router hop."""
+    conf = zenoh_config(ZenohSettings(mode=mode, connect=[endpoint], listen=[PEER_LISTEN] if mode == "peer" else []))
     conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 500,
                                                    "period_increase_factor": 2}))
     return conf
@@ -73,8 +81,10 @@ class Collector:
     :attr:`dropped`), so memory is bounded.
     """
 
-    def __init__(self, endpoint: str, clock_ns: Callable[[], int] = time.time_ns, max_items: int = 2_000_000) -> None:
+    def __init__(self, endpoint: str, clock_ns: Callable[[], int] = time.time_ns, max_items: int = 2_000_000,
+                 mode: Literal["client", "peer"] = "client") -> None:
         self.endpoint = endpoint
+        self.mode: Literal["client", "peer"] = mode
         self._clock_ns = clock_ns
         self.max_items = max_items
         self._inbox: queue.SimpleQueue[tuple[int, str, bytes, bool]] = queue.SimpleQueue()
@@ -90,7 +100,7 @@ class Collector:
         self._subs: list[zenoh.Subscriber[None]] = []
 
     def __enter__(self) -> Collector:
-        self.session = zenoh.open(client_config(self.endpoint))
+        self.session = zenoh.open(client_config(self.endpoint, self.mode))
         self._subs = [
             self.session.declare_subscriber(keys.position_all_selector(), self._on_position),
             self.session.declare_subscriber(keys.calibration_all_selector(), self._on_calibration),

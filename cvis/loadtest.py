@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import psutil
 
@@ -83,6 +83,7 @@ class LoadSystem(System):
                               tuple(obus), str(self.log_dir / f"{name}.log"), self.max_runtime_s, self.config.verbose,
                               tick_s=self.worker_tick_s, late_after_s=late_after_ms(self.worker_tick_s) / 1e3,
                               stats_path=str(self.stats_path(name)), can_bus=self.can_bus,
+                              zenoh_mode=self.config.zenoh_mode,
                               profile_path=str(self.profile_dir / f"{name}.prof") if self.profile_dir else None)
             out[name] = WorkerProcess(spec, self._ctx)
         return out
@@ -174,6 +175,9 @@ class LoadTestConfig:
     can_bus: str = "replay"
     """Each OBU's CAN bus: ``replay`` (its log as a python-can bus) or ``virtual`` (a feeder sends it onto a
     python-can virtual channel): :mod:`cvis.loadtest_worker`."""
+    zenoh_mode: Literal["client", "peer"] = "client"
+    """How the processes join zenoh: clients of the router, or peers connected to each other directly
+    (:attr:`cvis.system.SystemConfig.zenoh_mode`)."""
     verbose: bool = False
     profile_dir: Path | None = None
     """Measurement only (``bench``): each worker profiles its loop into ``<profile_dir>/<worker>.prof``."""
@@ -337,7 +341,8 @@ def _run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] |
     max_runtime_s = lead_s + cfg.duration_s + 60.0
     system = LoadSystem(SystemConfig(run_dir=prepared.run_dir, road_db=prepared.road_db, vehicle_ids=hinted,
                                      lead_s=lead_s, report_rate_hz=cfg.report_rate_hz, log_dir=cfg.work_dir / "logs",
-                                     start_timeout_s=30.0 + 2.0 * n_workers, verbose=cfg.verbose),
+                                     start_timeout_s=30.0 + 2.0 * n_workers, verbose=cfg.verbose,
+                                     zenoh_mode=cfg.zenoh_mode),
                         per_worker, max_runtime_s, cfg.profile_dir, cfg.worker_tick_s, cfg.can_bus)
     sampler = _ProcSampler()
     marked = False
@@ -383,7 +388,7 @@ def _run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] |
     config = {"vehicles": cfg.vehicles, "obus": len(hinted), "duration_s": cfg.duration_s,
               "headway_s": cfg.headway_s, "seed": cfg.seed, "obus_per_worker": per_worker, "workers": n_workers,
               "rsus": len(system.rsus), "report_rate_hz": cfg.report_rate_hz, "can_rate_hz": cfg.can_rate_hz,
-              "worker_tick_s": cfg.worker_tick_s, "can_bus": cfg.can_bus,
+              "worker_tick_s": cfg.worker_tick_s, "can_bus": cfg.can_bus, "zenoh_mode": cfg.zenoh_mode,
               "road_db": str(prepared.road_db), **dict(prepared.options), "run_dir": str(prepared.run_dir)}
     report = build_report(config=config, score=score, actuations=load_actuations(prepared.run_dir),
                           calibrations_received=calib,

@@ -155,6 +155,10 @@ def loadtest(
     can_bus: Annotated[str, typer.Option("--can-bus", help="each OBU's python-can bus: replay (its CAN log as a bus "
                                          "interface, paced by the clock) or virtual (a feeder thread per worker "
                                          "sends the log onto a virtual channel: what that hop costs)")] = "replay",
+    zenoh_mode: Annotated[str, typer.Option("--zenoh-mode", help="client: every process a client of the router "
+                                            "(each message takes the router hop); peer: RSUs, OBU workers and "
+                                            "the collector also listen on loopback and, told of each other by "
+                                            "the router, connect directly")] = "client",
     streams: Annotated[str, typer.Option("--streams", help="auto | corridor | topology: the load scenario's "
                                          "streams (auto: the corridor's on the bundled corridor)")] = "auto",
     sweep: Annotated[str | None, typer.Option("--sweep", help="run these sizes in sequence, e.g. 10,50,100,200 "
@@ -205,6 +209,8 @@ def loadtest(
         raise CliError(f"--worker-tick-ms: {worker_tick_ms:g} ms: must be in [5, 200] ms")
     if can_bus not in ("replay", "virtual"):
         raise CliError(f"--can-bus: {can_bus!r}: one of replay, virtual")
+    if zenoh_mode not in ("client", "peer"):
+        raise CliError(f"--zenoh-mode: {zenoh_mode!r}: one of client, peer")
     if streams not in ("auto", "corridor", "topology"):
         raise CliError(f"--streams: {streams!r}: one of auto, corridor, topology")
     try:
@@ -220,7 +226,8 @@ def loadtest(
                          headway_s=headway_s, seed=seed, obus_per_worker=obus_per_worker,
                          report_rate_hz=report_rate_hz, can_rate_hz=rate_hz,
                          lanes=parse_lanes(lanes) if lanes is not None else None, streams=streams, verbose=verbose,
-                         can_bus=can_bus, worker_tick_s=worker_tick_ms / 1e3)
+                         can_bus=can_bus, worker_tick_s=worker_tick_ms / 1e3,
+                         zenoh_mode="peer" if zenoh_mode == "peer" else "client")
     try:
         with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
                       TimeElapsedColumn(), console=console, transient=True,

@@ -32,6 +32,7 @@ import time
 from dataclasses import dataclass
 from multiprocessing.context import SpawnContext, SpawnProcess
 from pathlib import Path
+from typing import Literal
 
 from cvis.heap import freeze_startup_heap
 from cvis.system import DaemonProcess, ExitInfo, SystemRunError
@@ -69,6 +70,8 @@ class WorkerSpec:
     state_interval_s: float = 60.0
     can_bus: str = "replay"
     """Each OBU's CAN bus: ``replay`` (its log as a python-can bus) or ``virtual`` (the hub's; module docstring)."""
+    zenoh_mode: Literal["client", "peer"] = "client"
+    """The worker's session: a client of the router, or a peer (:func:`cvis.collector.client_config`)."""
     profile_path: str | None = None
     """Measurement only: profile the loop (cProfile on this thread's CPU time, ``time.thread_time``) into this file."""
 
@@ -96,7 +99,7 @@ def worker_main(spec: WorkerSpec) -> None:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     settings = [ObuSettings(
         vehicle_id=o.vehicle_id, road_db=Path(spec.road_db), report_rate_hz=spec.report_rate_hz,
-        zenoh=ZenohSettings(mode="client", connect=[spec.endpoint]),
+        zenoh=ZenohSettings(mode=spec.zenoh_mode, connect=[spec.endpoint]),
         can=CanFeedSettings(log_file=Path(o.can_log), epoch_ns=spec.epoch_ns,
                             replay_via="bus" if spec.can_bus == "replay" else "virtual",
                             late_after_s=spec.late_after_s),
@@ -107,7 +110,7 @@ def worker_main(spec: WorkerSpec) -> None:
     hub = FeedHub(late_after_ns=round(spec.late_after_s * 1e9))
     loop = _LoopStats(spec.tick_s)
     rx_us: list[int] = []
-    with zenoh.open(client_config(spec.endpoint)) as session:
+    with zenoh.open(client_config(spec.endpoint, spec.zenoh_mode)) as session:
         daemons = [ObuDaemon(s, session, index, profile, feed_opener=hub.open_feed, poll_can=True) for s in settings]
         started: list[ObuDaemon] = []
         try:

@@ -32,9 +32,9 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import IO
+from typing import IO, Literal
 
-from cvis.collector import Collector, ReceivedCalibration, ReceivedReport
+from cvis.collector import PEER_LISTEN, Collector, ReceivedCalibration, ReceivedReport
 from cvis.scoring import RunScore, score_run
 from cvis.sim_run import SimRun, StartHint, SystemRunError, load_actuations, load_truth, start_hints
 from protocol.status import Heartbeat
@@ -221,6 +221,10 @@ class SystemConfig:
     state_dir: Path | None = None
     verbose: bool = False
     env: Mapping[str, str] = field(default_factory=dict)
+    zenoh_mode: Literal["client", "peer"] = "client"
+    """How the daemons and the collector join: clients of the router (every message takes the router hop), or
+    peers that also listen on a free loopback port and, told of each other by the router's gossip, connect directly
+    (a calibration goes from its RSU straight to the OBUs' processes)."""
 
 
 class System:
@@ -274,15 +278,21 @@ class System:
     def _verbosity(self) -> list[str]:
         return ["-v"] if self.config.verbose else []
 
+    def _zenoh_args(self) -> list[str]:
+        """The daemons' zenoh options: connect to the router; as peers also listen (:attr:`SystemConfig.zenoh_mode`)."""
+        if self.config.zenoh_mode == "peer":
+            return ["--connect", self.endpoint, "--mode", "peer", "--listen", PEER_LISTEN]
+        return ["--connect", self.endpoint]
+
     def _rsu_process(self, rsu_id: str) -> DaemonProcess:
-        args = ["rsu", "run", "--rsu-id", rsu_id, "--road-db", str(self.road_db), "--connect", self.endpoint,
+        args = ["rsu", "run", "--rsu-id", rsu_id, "--road-db", str(self.road_db), *self._zenoh_args(),
                 "--source", "sim", "--path", str(self.run.path), "--epoch-ns", str(self.epoch_ns),
                 *self._verbosity()]
         return DaemonProcess(f"rsu_{rsu_id}" if not rsu_id.startswith("rsu") else rsu_id, args,
                              self.log_dir / f"{rsu_id}.log", f"rsu {rsu_id} running", self.config.env)
 
     def _obu_process(self, vehicle_id: str) -> DaemonProcess:
-        args = ["obu", "run", "--vehicle-id", vehicle_id, "--road-db", str(self.road_db), "--connect", self.endpoint,
+        args = ["obu", "run", "--vehicle-id", vehicle_id, "--road-db", str(self.road_db), *self._zenoh_args(),
                 "--can-log", str(self.run.can_log(vehicle_id)), "--epoch-ns", str(self.epoch_ns),
                 "--rate-hz", f"{self.config.report_rate_hz:g}",
                 "--state-file", str(self.state_dir / f"{vehicle_id}.json"), *self._verbosity()]
@@ -315,7 +325,7 @@ class System:
             self.obus = self._obu_processes()
             for proc in self.daemons:
                 proc.spawn()
-            self.collector = Collector(self.endpoint).__enter__()
+            self.collector = Collector(self.endpoint, mode=self.config.zenoh_mode).__enter__()
             wait_ready(self.daemons, self.config.start_timeout_s)
             first_can_ns = self.wall_ns(self.run.first_frame_s)
             late_s = (time.time_ns() - first_can_ns) / 1e9
