@@ -1,9 +1,12 @@
 """Vehicle profiles: which CAN signals carry the motion of a car, in which units, and the car's geometry.
 
-A profile is a TOML file (format and one example per supported car in ``obu/profiles/README.md``), validated by
-pydantic into a frozen :class:`VehicleProfile` and cross-checked against its DBC file (every named message and
-signal must exist there). :func:`load_profile` is the only entry point that reads files; everything else here is
-pure.
+A profile is a TOML or JSON file (format and one example per supported car in ``obu/profiles/README.md``), read
+by suffix: ``.json`` (any case) is JSON, anything else TOML. Both hold the same document (JSON: one object whose
+keys are the TOML tables; duplicate keys are an error) and go through the same validation: pydantic into a frozen
+:class:`VehicleProfile` and a cross-check against its DBC file (every named message and signal must exist there;
+a steering-ratio polynomial must cover the steering-wheel angles the profile accepts). Relative paths (``dbc_path``)
+are relative to the profile file's directory in either format. :func:`load_profile` is the only entry point that
+reads files; everything else here is pure.
 
 Sign conventions after decoding are those of :mod:`obu.sample` (ISO 8855: angles and yaw rate positive to the
 left, counter-clockwise seen from above; speeds positive forward). A source's ``sign`` (+1 or -1) maps the DBC
@@ -13,6 +16,7 @@ value onto that convention. Units name the DBC signal's physical unit; the decod
 from __future__ import annotations
 
 import functools
+import json
 import math
 import re
 import tomllib
@@ -310,11 +314,38 @@ def check_against_dbc(profile: VehicleProfile, db: cantools.database.Database) -
             for sig in sigs:
                 if sig not in names:
                     problems.append(f"signals.{field}.{key}: message {src.message} has no signal {sig!r}")
+        if field == "steering_wheel_angle" and profile.geometry.steering_ratio_poly is not None:
+            problems.extend(_check_poly_range(profile, src, message))
     return problems
 
 
+def _check_poly_range(profile: VehicleProfile, src: SignalSource, message: cantools.database.Message) -> list[str]:
+    """A ratio polynomial must cover every steering-wheel angle the profile accepts (valid_range, DBC ranges)."""
+    bounds: list[tuple[float, str]] = []  # (largest accepted |angle| in `unit`, where that limit comes from)
+    if src.valid_range is not None:
+        bounds.append((max(abs(v) for v in src.valid_range), "valid_range"))
+    if src.use_dbc_range:
+        extents = [max(abs(s.minimum), abs(s.maximum)) for s in message.signals if s.name in src.signals
+                   and s.minimum is not None and s.maximum is not None and s.minimum < s.maximum]
+        if len(extents) == len(src.signals):  # every summed signal bounded by its DBC range
+            bounds.append((sum(extents), f"the DBC range of {', '.join(src.signals)}"))
+    if not bounds:
+        return []
+    bound, origin = min(bounds)
+    bound_deg = math.degrees(bound * ANGLE_UNITS[src.unit])
+    max_deg = profile.geometry.steering_ratio_poly_max_deg
+    if bound_deg <= max_deg * (1.0 + 1e-9):
+        return []
+    return [f"geometry.steering_ratio_poly_max_deg: {max_deg:g} deg does not cover the steering-wheel angles up to "
+            f"{bound_deg:g} deg that signals.steering_wheel_angle accepts ({origin}); raise it (the polynomial is "
+            "checked > 0 up to it) or narrow signals.steering_wheel_angle.valid_range"]
+
+
 def load_profile(path: str | Path) -> VehicleProfile:
-    """Read, validate and DBC-check a TOML profile. Raises ProfileError naming the file and the field."""
+    """Read, validate and DBC-check a profile: JSON if the suffix is ``.json``, else TOML.
+
+    Raises ProfileError naming the file and the field (or the line and column of a syntax error).
+    """
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -322,10 +353,7 @@ def load_profile(path: str | Path) -> VehicleProfile:
         raise ProfileError(f"{path}: no such profile file") from None
     except OSError as exc:
         raise ProfileError(f"{path}: cannot read: {exc}") from exc
-    try:
-        data: dict[str, Any] = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ProfileError(f"{path}: invalid TOML: {exc}") from exc
+    data = _parse_json(path, text) if path.suffix.lower() == ".json" else _parse_toml(path, text)
     try:
         profile = VehicleProfile.model_validate(data, context={"base_dir": path.resolve().parent})
     except ValidationError as exc:
@@ -334,6 +362,35 @@ def load_profile(path: str | Path) -> VehicleProfile:
     if problems:
         raise ProfileError(f"{path}: " + "; ".join(problems))
     return profile
+
+
+def _parse_toml(path: Path, text: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ProfileError(f"{path}: invalid TOML: {exc}") from exc
+
+
+def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """object_pairs_hook: a key given twice is an error (as in TOML), not silently the last value."""
+    obj: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in obj:
+            raise ProfileError(f"duplicate key {key!r}")
+        obj[key] = value
+    return obj
+
+
+def _parse_json(path: Path, text: str) -> dict[str, Any]:
+    try:
+        data = json.loads(text, object_pairs_hook=_no_duplicate_keys)
+    except json.JSONDecodeError as exc:
+        raise ProfileError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    except ProfileError as exc:
+        raise ProfileError(f"{path}: invalid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise ProfileError(f"{path}: invalid JSON: the top level must be an object {{...}}, got {type(data).__name__}")
+    return data
 
 
 def _format_errors(exc: ValidationError) -> str:
