@@ -7,13 +7,20 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from cvis.errors import CliError
+from cvis.errors import CliError, check_output_file, describe_validation_error
 from cvis.heap import freeze_startup_heap
 from obu.association import AcquireMode
 from obu.tracker import Method
 
 if TYPE_CHECKING:
     from obu.can_feed import LogFeed
+    from obu.settings import StartHint
+    from road_db.index import RoadIndex
+
+START_POSE_METAVAR = "X,Y,HEADING_DEG"
+START_POSE_HELP = ("start pose of the front bumper in the database's local frame (m, m, deg counter-clockwise from "
+                   "east), e.g. where the car was parked")
+"""``--start-pose`` of ``obu run`` and ``obu replay`` (both parsed by :func:`_pose_overrides`)."""
 
 app = typer.Typer(no_args_is_help=True, help="The onboard unit: lane-level positions from CAN and calibrations.")
 
@@ -25,7 +32,7 @@ def _obu() -> None:
 
 @app.command("replay")
 def replay(
-    profile: Annotated[str, typer.Option("--profile", help="vehicle profile: a built-in name or a TOML file")],
+    profile: Annotated[str, typer.Option("--profile", help="vehicle profile: a built-in name or a TOML or JSON file")],
     can_log: Annotated[Path, typer.Option("--can", help="CAN log (.log candump, .asc, .blf, ...)")],
     out: Annotated[Path, typer.Option("--out", help="position reports to write (JSON Lines)")],
     road_db: Annotated[Path | None, typer.Option("--road-db", help="road database JSON (default: bundled)")] = None,
@@ -38,20 +45,28 @@ def replay(
     acquire: Annotated[
         AcquireMode | None,
         typer.Option("--acquire", help="first: accept the first lone crossing (single-vehicle replay); hint: only "
-                     "a crossing on --start-section. Default: hint with --start-section, else first"),
+                     "a crossing on --start-section; pose: gate the first crossing on --start-pose. Default: pose "
+                     "with --start-pose, hint with --start-section, else first (refused when the calibrations "
+                     "prove to come from several vehicles)"),
     ] = None,
     start_section: Annotated[str | None, typer.Option("--start-section", help="section of the first loop")] = None,
     start_lane: Annotated[str | None, typer.Option("--start-lane", help="lane of the first loop")] = None,
+    start_pose: Annotated[str | None, typer.Option(
+        "--start-pose", metavar=START_POSE_METAVAR,
+        help=START_POSE_HELP + "; the pose at the first sample's time (with --acquire pose)")] = None,
     latency_ms: Annotated[float, typer.Option("--latency-ms", min=0.0, help="added to each sent_at_ns")] = 0.0,
 ) -> None:
     """Replay a CAN log and calibration messages through the OBU core; write PositionReports (JSON Lines).
 
     A CAN log line that is not a frame is skipped, each named (file:line) on stderr and counted in the summary; a
-    log that cannot be read, or holds no frame the profile decodes, is an error (exit 2, no output written)."""
+    log that cannot be read, or holds no frame the profile decodes, is an error (exit 2, no output written). The
+    same for calibrations: a line that is not a message is skipped (the first 20 named on stderr, all counted); a
+    file with lines of which none is a message is an error (exit 2, no output written)."""
     from obu.association import AssociationConfig
     from obu.can.source import LogReadError
     from obu.profile import find_profile
     from obu.replay import MAX_CAN_PROBLEMS, ReplayError, replay_files
+    from obu.settings import apply_start_pose
     from obu.tracker import Tracker, TrackerConfig
     from protocol.ids import check_id
     from road_db import default_db_path
@@ -63,6 +78,7 @@ def replay(
         raise CliError(f"--can {can_log}: no such file")
     if calibrations is not None and not calibrations.is_file():
         raise CliError(f"--calibrations {calibrations}: no such file")
+    check_output_file(out, "--out")  # now, not after the replay
     vehicle = find_profile(profile)
     index = RoadIndex.build(load_road_db(road_db if road_db is not None else default_db_path()))
     for name, value, lookup in (("--start-section", start_section, index.section),
@@ -72,15 +88,25 @@ def replay(
                 lookup(value)
             except LookupError as exc:
                 raise CliError(f"{name}: {exc}") from None
-    mode = acquire if acquire is not None else (AcquireMode.HINT if start_section is not None else AcquireMode.FIRST)
+    mode = acquire if acquire is not None else (
+        AcquireMode.POSE if start_pose is not None else AcquireMode.HINT if start_section is not None
+        else AcquireMode.FIRST)
     if mode is AcquireMode.HINT and start_section is None:
         typer.echo("warning: --acquire hint without --start-section: the OBU will never acquire", err=True)
+    if mode is AcquireMode.FIRST and calibrations is not None:
+        _check_one_vehicle(calibrations, index, explicit=acquire is not None)
+    hint = _replay_start_hint(mode, method, start_section, start_lane, start_pose)
     config = TrackerConfig(association=AssociationConfig(acquire=mode, start_section_id=start_section,
                                                          start_lane_id=start_lane))
     tracker = Tracker(index, vehicle, method=method, vehicle_id=vehicle_id, config=config)
+    at_start = None if hint is None else (lambda t_ns: apply_start_pose(tracker, hint, index, t_ns))
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)  # as the other commands' outputs
+    except OSError as exc:
+        raise CliError(f"--out {out}: cannot create {out.parent}: {exc.strerror or exc}") from None
     try:
         summary = replay_files(vehicle, can_log, tracker, calibrations, out, rate_hz=rate_hz,
-                               latency_ns=round(latency_ms * 1e6))
+                               latency_ns=round(latency_ms * 1e6), at_start=at_start)
     except (LogReadError, ReplayError) as exc:
         raise CliError(str(exc)) from None
     for problem in summary.can_problems:
@@ -88,8 +114,10 @@ def replay(
     if summary.can_bad_lines > MAX_CAN_PROBLEMS:
         typer.echo(f"warning: CAN log {can_log}: {summary.can_bad_lines - MAX_CAN_PROBLEMS} more bad lines skipped",
                    err=True)
-    for bad in summary.bad_lines:
+    for bad in summary.bad_lines[:MAX_CAN_PROBLEMS]:
         typer.echo(f"{calibrations}:{bad.line_no}: {bad.message}", err=True)
+    if len(summary.bad_lines) > MAX_CAN_PROBLEMS:
+        typer.echo(f"{calibrations}: {len(summary.bad_lines) - MAX_CAN_PROBLEMS} more bad lines skipped", err=True)
     c = summary.tracker
     typer.echo(
         f"replay ({method.value}): {summary.samples} samples, {summary.calibrations_read} calibrations read"
@@ -124,6 +152,49 @@ def _pose_overrides(text: str | None) -> dict[str, float]:
     return {"x_m": values[0], "y_m": values[1], "heading_deg": values[2]}
 
 
+def _check_one_vehicle(calibrations: Path, index: RoadIndex, *, explicit: bool) -> None:
+    """``--acquire first`` takes the first lone crossing, whoever made it: refuse a calibration file that proves
+    to hold several vehicles' crossings (:mod:`obu.acquisition_check`) unless ``first`` was asked for explicitly
+    (then a warning)."""
+    from obu.acquisition_check import other_vehicles_evidence
+    from obu.replay import read_calibrations
+
+    messages, _ = read_calibrations(calibrations)
+    evidence = other_vehicles_evidence(messages, index)
+    if evidence is None:
+        return
+    what = (f"{calibrations} holds crossings of more than one vehicle ({evidence}): before its first fix the OBU "
+            "cannot tell its own first crossing from another's")
+    if explicit:
+        typer.echo(f"warning: --acquire first: {what}; the first lone crossing is taken whoever made it", err=True)
+        return
+    raise CliError(f"{what}. Give where it starts: --start-section (and --start-lane) of its first loop, or "
+                   f"--start-pose {START_POSE_METAVAR}; or --acquire first to take the first lone crossing anyway")
+
+
+def _replay_start_hint(mode: AcquireMode, method: Method, section: str | None, lane: str | None,
+                       pose_text: str | None) -> StartHint | None:
+    """``obu replay``'s start pose as the daemon's ``[start]`` settings (parsed and validated as ``obu run``'s
+    ``--start-pose``), or None without one; ``CliError`` when the pose and the acquisition mode do not go together."""
+    from pydantic import ValidationError
+
+    from obu.settings import StartHint
+
+    pose = _pose_overrides(pose_text)
+    if mode is AcquireMode.POSE and not pose:
+        raise CliError(f"--acquire pose needs --start-pose {START_POSE_METAVAR} (else the OBU never acquires)")
+    if not pose:
+        return None
+    if mode is not AcquireMode.POSE:
+        raise CliError(f"--start-pose is used with --acquire pose, not {mode.value!r} (give --acquire pose)")
+    if method is not Method.OURS:
+        raise CliError("--acquire pose needs --method ours (the paper's method has no covariance)")
+    try:
+        return StartHint(section_id=section, lane_id=lane, acquire="pose", **pose)
+    except ValidationError as exc:
+        raise CliError(f"--start-pose {pose_text!r}: {describe_validation_error(exc)}") from None
+
+
 def _warn_bad_log(feed: LogFeed | None) -> None:
     """At exit: what of the replayed CAN log was skipped or could not be read (the heartbeat counted it too)."""
     if feed is None:
@@ -140,7 +211,7 @@ def _warn_bad_log(feed: LogFeed | None) -> None:
 def run(
     config: Annotated[Path | None, typer.Option("--config", "-c", help="settings TOML (see obu/examples)")] = None,
     vehicle_id: Annotated[str | None, typer.Option("--vehicle-id", help="this vehicle's ID")] = None,
-    profile: Annotated[str | None, typer.Option("--profile", help="vehicle profile: built-in name or TOML file")
+    profile: Annotated[str | None, typer.Option("--profile", help="vehicle profile: built-in name or TOML or JSON file")
                        ] = None,
     road_db: Annotated[Path | None, typer.Option("--road-db", help="road database JSON (default: bundled)")] = None,
     method: Annotated[Method | None, typer.Option("--method", help="ours (default) or paper")] = None,
@@ -165,9 +236,7 @@ def run(
     start_s: Annotated[float | None, typer.Option(
         "--start-s", help="start pose on --start-lane: front bumper this far along --start-section, m")] = None,
     start_pose: Annotated[str | None, typer.Option(
-        "--start-pose", metavar="X,Y,HEADING_DEG",
-        help="start pose of the front bumper in the database's local frame (m, m, deg counter-clockwise from "
-             "east), e.g. where the car was parked")] = None,
+        "--start-pose", metavar=START_POSE_METAVAR, help=START_POSE_HELP)] = None,
     depth: Annotated[int | None, typer.Option("--subscription-depth", help="connections followed downstream")
                      ] = None,
     state_file: Annotated[Path | None, typer.Option("--state-file", help="learned-parameter file (JSON)")] = None,

@@ -10,10 +10,14 @@ is what runs on the road.
   no frame or none the profile decodes into a sample :class:`ReplayError`: there is nothing to replay.
 * Calibrations: one :class:`protocol.calibration.CalibrationMessage` JSON object per line, as on the wire
   (:func:`protocol.codec.decode_calibration`); blank lines are skipped; a bad line is counted and reported with its
-  line number, never fatal. The file may hold messages caused by other vehicles: the tracker's association decides.
+  line number, not fatal while some line is a message; a file with lines of which none is a message (e.g. a CAN
+  log given by mistake) raises :class:`ReplayError`, before anything is written. The file may hold messages caused
+  by other vehicles: the tracker's association decides.
 * Delivery time: a message reaches the OBU at its ``sent_at_ns`` plus ``latency_ns`` (default 0: ``sent_at_ns``
   already includes the RSU's processing delay; add the network's). Messages and samples are merged by time; a
   message delivered at the same nanosecond as a sample is handled after it.
+* Start: ``at_start`` (e.g. the daemon's start pose, :func:`obu.settings.apply_start_pose`) is called with the
+  first sample's time before that sample and the messages due by then are handled.
 * Reports: one every ``1 / rate_hz`` seconds on the grid of multiples of the period (UTC ns), from the first sample
   to the last, each made after every input up to its time. At the end the tracker decides the messages still
   queued (their outcomes are counted in the summary). They are written to a temporary file beside ``out_path``,
@@ -103,10 +107,13 @@ def run_replay(
     rate_hz: float = 10.0,
     latency_ns: int = 0,
     hears: Callable[[CalibrationMessage], bool] | None = None,
+    at_start: Callable[[int], object] | None = None,
 ) -> Iterator[PositionReport]:
     """Merge samples and calibrations by time through ``tracker``; yield its reports at ``rate_hz`` (pure).
     ``hears``: whether the vehicle receives a message when it is due (e.g. the daemon's section subscriptions,
-    which follow the reports yielded so far); a message it does not hear is dropped. A sample flagged
+    which follow the reports yielded so far); a message it does not hear is dropped. ``at_start``: called with
+    the first sample's time before the tracker takes that sample or a message (e.g. to give it the start pose, as
+    the daemon does before its first input). A sample flagged
     FLAG_TIME_STEP (the log's clock was set back) restarts the tracker's time line and the report grid
     (:meth:`obu.tracker.Tracker.restart_time_line`), and the messages due after its time are delivered (again) on
     the new line: a clock set back was wrong before, so those delivered early on the old line are the new line's.
@@ -120,6 +127,7 @@ def run_replay(
     qi = 0
     next_report: int | None = None
     last_t: int | None = None
+    started = False
 
     def deliver(until_ns: int, inclusive: bool) -> None:
         nonlocal qi
@@ -140,6 +148,10 @@ def run_replay(
             back = min(qi, bisect.bisect_left(due_ns, t))
             tracker.counters["calibrations_reoffered"] = tracker.counters.get("calibrations_reoffered", 0) + qi - back
             qi = back
+        if not started:
+            started = True
+            if at_start is not None:
+                at_start(t)
         if next_report is None:
             next_report = -(-t // period_ns) * period_ns
         while next_report < t:
@@ -170,13 +182,19 @@ def replay_files(
     *,
     rate_hz: float = 10.0,
     latency_ns: int = 0,
+    at_start: Callable[[int], object] | None = None,
 ) -> ReplaySummary:
     """Replay a CAN log and a calibration file through ``tracker``, writing the reports as JSON Lines (module
-    docstring). Raises :class:`ReplayError` for a CAN log that cannot be read or gives no sample."""
+    docstring; ``at_start`` as :func:`run_replay`'s). Raises :class:`ReplayError` for a CAN log that cannot be
+    read or gives no sample, and for a calibration file with lines of which none is a message."""
     summary = ReplaySummary()
     msgs: list[CalibrationMessage] = []
     if calibrations_path is not None:
         msgs, summary.bad_lines = read_calibrations(calibrations_path)
+        if not msgs and summary.bad_lines:
+            first = summary.bad_lines[0]
+            raise ReplayError(f"{calibrations_path}: no line is a calibration message ({len(summary.bad_lines)} bad "
+                              f"lines; the first, line {first.line_no}: {first.message})")
     summary.calibrations_read = len(msgs)
     decoder = FrameDecoder(profile)
 
@@ -192,7 +210,8 @@ def replay_files(
     tmp = out_path if direct else out_path.with_name(f".{out_path.name}.{os.getpid()}.tmp")
     try:
         with tmp.open("wb") as out:
-            for report in run_replay(tracker, samples, msgs, rate_hz=rate_hz, latency_ns=latency_ns):
+            for report in run_replay(tracker, samples, msgs, rate_hz=rate_hz, latency_ns=latency_ns,
+                                     at_start=at_start):
                 out.write(encode(report))
                 out.write(b"\n")
                 summary.reports_written += 1

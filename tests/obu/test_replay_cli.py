@@ -128,11 +128,25 @@ def test_replay_writes_lane_level_positions_and_reports_bad_lines(inputs: dict[s
     assert tracked[0].status is PositionStatus.TRACKING
 
 
+def test_without_a_start_a_file_of_several_vehicles_crossings_is_refused(inputs: dict[str, Path]) -> None:
+    """``first`` (the default without a start) would take whichever lone crossing comes first: the file holds one
+    loop actuated twice 2.5 s apart, which no single car does, so the replay asks for a start instead."""
+    out = inputs["dir"] / "refused.jsonl"
+    proc = _obu("replay", "--profile", "cvis_sim_car", "--can", str(inputs["can"]), "--calibrations",
+                str(inputs["cal"]), "--out", str(out))
+    assert proc.returncode == 2, proc.stderr
+    assert "error: " in proc.stderr and "lp_e_link_1 was actuated twice 2.50 s apart" in proc.stderr
+    assert "--start-section" in proc.stderr and "--start-pose" in proc.stderr and "--acquire first" in proc.stderr
+    assert not out.exists()
+
+
 def test_replay_paper_method_and_no_calibrations(inputs: dict[str, Path]) -> None:
     out = inputs["dir"] / "paper.jsonl"
     proc = _obu("replay", "--profile", str(builtin_profile_path("cvis_sim_car")), "--can", str(inputs["can"]),
-                "--calibrations", str(inputs["cal"]), "--out", str(out), "--method", "paper", "--rate-hz", "5")
+                "--calibrations", str(inputs["cal"]), "--out", str(out), "--method", "paper", "--rate-hz", "5",
+                "--acquire", "first")
     assert proc.returncode == 0, proc.stderr
+    assert "warning: --acquire first: " in proc.stderr and "holds crossings of more than one vehicle" in proc.stderr
     assert "replay (paper)" in proc.stderr and "1 accepted" in proc.stderr
     reports = [decode_position_report(line.encode()) for line in out.read_text().splitlines()]
     assert all(b.t_ns - a.t_ns == 200_000_000 for a, b in itertools.pairwise(reports))
@@ -252,3 +266,86 @@ def test_replay_of_a_broken_empty_or_useless_log_is_an_error_and_writes_nothing(
     old.write_text("old\n")
     proc = _obu("replay", "--profile", "cvis_sim_car", "--can", str(d / "empty.log"), "--out", str(old))
     assert proc.returncode == 2 and old.read_text() == "old\n"
+
+
+def test_replay_acquire_pose_gates_the_first_crossing_on_the_start_pose(inputs: dict[str, Path]) -> None:
+    """``--start-pose`` (as ``obu run``'s) is the pose at the first sample: the first crossing is then gated on it."""
+    base = ["replay", "--profile", "cvis_sim_car", "--can", str(inputs["can"]), "--calibrations", str(inputs["cal"]),
+            "--acquire", "pose"]
+    out = inputs["dir"] / "pose.jsonl"
+    proc = _obu(*base, "--out", str(out), "--start-pose", f"{X0_M},-5.25,0")  # where the car is at T0
+    assert proc.returncode == 0, proc.stderr
+    assert "2 calibrations read (2 bad lines), 1 accepted, 1 rejected" in proc.stderr, proc.stderr
+    assert "accepted.in_gate 1" in proc.stderr, proc.stderr  # gated on the pose (not accepted.first_crossing)
+    reports = [decode_position_report(line.encode()) for line in out.read_text().splitlines()]
+    tracked = [r for r in reports if r.status is PositionStatus.TRACKING]
+    assert tracked
+    for r in tracked:
+        assert (r.section_id, r.lane_id) == ("e_link", "e_link_1")
+        assert r.x_m == pytest.approx(true_x(r.t_ns), abs=0.3)
+    # a pose 100 m off: the crossing is outside its gate
+    proc = _obu(*base, "--out", str(inputs["dir"] / "pose_off.jsonl"), "--start-pose", f"{X0_M + 100},-5.25,0")
+    assert proc.returncode == 0, proc.stderr
+    assert "0 accepted, 2 rejected" in proc.stderr and "rejected.outside_gate 2" in proc.stderr, proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ([], "error: --acquire pose needs --start-pose X,Y,HEADING_DEG"),
+        (["--start-pose", "1,2"], "error: --start-pose '1,2': expected X,Y,HEADING_DEG"),
+        (["--start-pose", "1e9,0,0"], "error: --start-pose '1e9,0,0': x_m: "),
+        (["--start-pose", "1,2,0", "--method", "paper"], "error: --acquire pose needs --method ours"),
+    ],
+)
+def test_replay_acquire_pose_without_a_usable_start_pose_is_an_error(inputs: dict[str, Path], args: list[str],
+                                                                     message: str) -> None:
+    out = inputs["dir"] / "no_pose.jsonl"
+    proc = _obu("replay", "--profile", "cvis_sim_car", "--can", str(inputs["can"]), "--calibrations",
+                str(inputs["cal"]), "--out", str(out), "--acquire", "pose", *args)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith(message), proc.stderr
+    assert not out.exists()
+
+
+def test_replay_of_a_calibration_file_without_a_message_is_an_error(inputs: dict[str, Path]) -> None:
+    """A CAN log given as --calibrations: an error naming it and its first bad line, not one warning per line."""
+    out = inputs["dir"] / "cal_is_can.jsonl"
+    proc = _obu("replay", "--profile", "cvis_sim_car", "--can", str(inputs["can"]), "--calibrations",
+                str(inputs["can"]), "--out", str(out))
+    assert proc.returncode == 2, proc.stderr
+    n = len(inputs["can"].read_text().splitlines())
+    assert proc.stderr == (f"error: {inputs['can']}: no line is a calibration message ({n} bad lines; the first, "
+                           "line 1: CalibrationMessage: not valid JSON: expected value at line 1 column 1)\n")
+    assert not out.exists()
+
+
+def test_replay_names_the_first_bad_calibration_lines_and_counts_the_rest(inputs: dict[str, Path]) -> None:
+    mostly_bad = inputs["dir"] / "mostly_bad.jsonl"
+    own = inputs["cal"].read_text().splitlines()[0]
+    mostly_bad.write_text("\n".join([*(f"garbage {i}" for i in range(50)), own]) + "\n")
+    proc = _obu("replay", "--profile", "cvis_sim_car", "--can", str(inputs["can"]), "--calibrations",
+                str(mostly_bad), "--out", str(inputs["dir"] / "mostly_bad_out.jsonl"))
+    assert proc.returncode == 0, proc.stderr
+    named = [line.removeprefix(f"{mostly_bad}:") for line in proc.stderr.splitlines()
+             if line.startswith(f"{mostly_bad}:") and line[len(f"{mostly_bad}:")].isdigit()]
+    assert [line.split(":")[0] for line in named] == [str(i) for i in range(1, 21)]
+    assert f"{mostly_bad}: 30 more bad lines skipped" in proc.stderr
+    assert "1 calibrations read (50 bad lines), 1 accepted" in proc.stderr  # the good line after them is used
+
+
+def test_replay_checks_out_before_the_run_and_names_it(inputs: dict[str, Path]) -> None:
+    a_file = inputs["dir"] / "a_file"
+    a_file.write_text("")
+    out = a_file / "x.jsonl"  # its parent is a regular file: cannot be made
+    proc = _obu("replay", "--profile", "cvis_sim_car", "--can", str(inputs["can"]), "--out", str(out))
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr == f"error: --out {out}: {a_file} is not a directory\n"
+    proc = _obu("replay", "--profile", "cvis_sim_car", "--can", str(inputs["can"]), "--out", str(inputs["dir"]))
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith(f"error: --out {inputs['dir']}: is a directory")
+    # missing directories are made, as for the other commands' outputs
+    nested = inputs["dir"] / "new" / "d" / "x.jsonl"
+    proc = _obu("replay", "--profile", "cvis_sim_car", "--can", str(inputs["can"]), "--out", str(nested))
+    assert proc.returncode == 0, proc.stderr
+    assert len(nested.read_text().splitlines()) == 119
