@@ -12,7 +12,9 @@ mixes the two takes ``offset_ns``.
 * :func:`accuracy_rows` -- absolute along/across error mean, p95, max and lane correct %, per vehicle, overall,
   and overall by status;
 * :func:`accepted_crossings` / :func:`score_association` -- the crossings each OBU accepted (the distinct
-  provenances of its reports) against who caused each actuation: correct, wrong (another car's crossing), missed;
+  provenances of its reports) against who caused each actuation: correct, wrong (another car's crossing),
+  missed, unknown, undecided (too near the run's end); each of a vehicle's actuations and accepted crossings
+  in exactly one of these (:class:`AssociationScore`);
 * :func:`calibration_latencies_ns` / :func:`fix_latencies_ns` / :func:`latency_stats` -- actuation to calibration
   received by the collector, and actuation to the first report carrying the fix (what a subscriber sees);
   :func:`rsu_latencies_ns` / :func:`delivery_latencies_ns` split the first at the RSU's put (its ``sent_at_ns``);
@@ -234,9 +236,12 @@ def accepted_crossings(reports: Iterable[PositionReport]) -> dict[str, list[Acce
 
 @dataclass(frozen=True)
 class AssociationScore:
-    """One OBU's association: of its ``own`` actuations (caused by it, decided by the end of the run), the
-    ``correct`` ones accepted and the ``missed`` ones not; ``wrong``: accepted crossings of other vehicles;
-    ``unknown``: accepted crossings matching no actuation of the run. Items are ``(loop_id, sim seconds, who)``."""
+    """One OBU's association. Its actuations (those it caused) split into exactly one of: ``correct`` (accepted),
+    ``missed`` (not accepted, though decided by the end of the run) and ``undecided`` (not accepted, too close to
+    the end of the run to tell); ``own`` counts the first two (``len(correct) + len(missed) == own``): an accepted
+    one is decided, however late. Its accepted crossings split into exactly one of: ``correct`` (its own
+    actuation), ``wrong`` (another vehicle's) and ``unknown`` (matching no actuation of the run, or one already
+    matched by another of its accepted crossings). Items are ``(loop_id, sim seconds, who)``."""
 
     vehicle_id: str
     own: int
@@ -244,6 +249,7 @@ class AssociationScore:
     wrong: tuple[tuple[str, float, tuple[str, ...]], ...] = ()
     missed: tuple[tuple[str, float], ...] = ()
     unknown: tuple[tuple[str, float], ...] = ()
+    undecided: tuple[tuple[str, float], ...] = ()
 
 
 def score_association(
@@ -251,9 +257,10 @@ def score_association(
     offset_ns: int, *, t0_ns: int = 0, decided_before_ns: int | None = None, tolerance_ns: int = 2_000_000,
 ) -> dict[str, AssociationScore]:
     """Each vehicle's :class:`AssociationScore`. An accepted crossing matches the actuation of the same loop whose
-    on time (shifted by ``offset_ns``) is within ``tolerance_ns``. Actuations after ``decided_before_ns`` (sim
-    clock) are left out of ``own``/``missed`` (the run ended before an OBU could decide them). Seconds in the
-    items are sim seconds after ``t0_ns``."""
+    on time (shifted by ``offset_ns``) is nearest, if within ``tolerance_ns``. An actuation after
+    ``decided_before_ns`` (sim clock) that its vehicle did not accept is ``undecided``, not ``missed`` (the run
+    ended before the OBU could decide it); one it did accept is ``correct`` and counts in ``own`` like any other.
+    Seconds in the items are sim seconds after ``t0_ns``."""
     by_loop: dict[str, list[Actuation]] = {}
     for a in actuations:
         by_loop.setdefault(a.loop_id, []).append(a)
@@ -265,8 +272,6 @@ def score_association(
 
     out: dict[str, AssociationScore] = {}
     for vid in vehicle_ids:
-        mine = [a for a in actuations if vid in a.vehicle_ids
-                and (decided_before_ns is None or a.on_time_ns <= decided_before_ns)]
         correct: list[tuple[str, float]] = []
         wrong: list[tuple[str, float, tuple[str, ...]]] = []
         unknown: list[tuple[str, float]] = []
@@ -274,15 +279,22 @@ def score_association(
         for c in accepted.get(vid, ()):
             found = find(c)
             t_s = (c.actuate_time_ns - offset_ns - t0_ns) / 1e9
-            if found is None:
+            if found is None or id(found) in hit:
                 unknown.append((c.loop_id, t_s))
             elif vid in found.vehicle_ids:
                 correct.append((c.loop_id, t_s))
                 hit.add(id(found))
             else:
                 wrong.append((c.loop_id, t_s, found.vehicle_ids))
-        missed = [(a.loop_id, (a.on_time_ns - t0_ns) / 1e9) for a in mine if id(a) not in hit]
-        out[vid] = AssociationScore(vid, len(mine), tuple(correct), tuple(wrong), tuple(missed), tuple(unknown))
+        missed: list[tuple[str, float]] = []
+        undecided: list[tuple[str, float]] = []
+        for a in actuations:
+            if vid not in a.vehicle_ids or id(a) in hit:
+                continue
+            late = decided_before_ns is not None and a.on_time_ns > decided_before_ns
+            (undecided if late else missed).append((a.loop_id, (a.on_time_ns - t0_ns) / 1e9))
+        out[vid] = AssociationScore(vid, len(correct) + len(missed), tuple(correct), tuple(wrong), tuple(missed),
+                                    tuple(unknown), tuple(undecided))
     return out
 
 
@@ -403,6 +415,21 @@ class RunScore:
     actuations: int
     calibrations_received: int
     reports_received: int
+    calibrations_by_rsu: dict[str, int] = field(default_factory=dict)
+    """Distinct calibrations (loop, actuation time) received from each RSU (by ``rsu_id``)."""
+
+    @property
+    def crossings(self) -> int:
+        """The vehicles' decided actuations: ``correct + missed`` (:class:`AssociationScore`)."""
+        return sum(s.own for s in self.association.values())
+
+    @property
+    def undecided(self) -> int:
+        return sum(len(s.undecided) for s in self.association.values())
+
+    @property
+    def unknown(self) -> int:
+        return sum(len(s.unknown) for s in self.association.values())
 
     @property
     def wrong(self) -> int:
@@ -426,6 +453,9 @@ def score_run(*, reports: Sequence[tuple[int, PositionReport]], calibrations: Se
     vids = sorted(truth)
     errors = {v: position_errors((r for _, r in reports if r.vehicle_id == v), truth[v], offset_ns) for v in vids}
     accepted = accepted_crossings(r for _, r in reports)
+    by_rsu: dict[str, set[tuple[str, int]]] = {}
+    for _, m in calibrations:
+        by_rsu.setdefault(m.rsu_id, set()).add((m.loop_id, m.actuate_time_ns))
     return RunScore(
         errors=errors, accuracy=accuracy_rows(errors),
         association=score_association(vids, accepted, actuations, offset_ns, t0_ns=t0_ns,
@@ -436,4 +466,5 @@ def score_run(*, reports: Sequence[tuple[int, PositionReport]], calibrations: Se
         actuations=len(actuations), calibrations_received=len(calibrations), reports_received=len(reports),
         rsu_latency=latency_stats(rsu_latencies_ns(calibrations)),
         delivery_latency=latency_stats(delivery_latencies_ns(calibrations)),
+        calibrations_by_rsu={rsu: len(keys) for rsu, keys in sorted(by_rsu.items())},
     )
