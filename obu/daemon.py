@@ -86,6 +86,7 @@ from cvis.id_conflict import IdConflictCheck
 from cvis.log_budget import LogBudget
 from cvis.net import open_session_retrying
 from cvis.pubsub import reply
+from obu.association import AcquireMode
 from obu.can.decoder import FrameDecoder
 from obu.can.listener import SampleListener
 from obu.can.source import can_filters_for
@@ -212,6 +213,10 @@ class ObuDaemon:
         self._link_up = self._has_link()
         log.info("obu %s started: profile %s, method %s, %s", self.vehicle_id, self.profile.name,
                  self.tracker.method.value, ", ".join(self._subs.selectors))
+        if self.settings.start.mode is AcquireMode.FIRST and self.settings.start.acquire is None:
+            log.warning("obu %s: no start section, lane or pose: it takes the first lone crossing it hears "
+                        "(acquire 'first'), which among other equipped vehicles may be another's; give [start] "
+                        "section_id / lane_id, a pose, or acquire = \"first\" to say so", self.vehicle_id)
 
     def _open_can(self) -> None:
         self._bus, self.feed = open_can(self.settings, can_filters_for(self._decoder), self._clock_ns,

@@ -263,6 +263,7 @@ def test_obu_tracks_a_sim_drive_calibrated_by_an_rsu_and_stops_on_sigint(sim_run
     log = "".join(obu.lines)
     assert "[bad_payload]" in log and "[key_mismatch]" in log, log  # each logged, the daemon went on
     assert "Traceback" not in log, log
+    assert "no start section, lane or pose: it takes the first lone crossing it hears" in log, log  # no [start]
 
 
 def test_obu_reloads_its_state_survives_a_router_restart_and_stops_on_sigterm(tmp_path: Path) -> None:
