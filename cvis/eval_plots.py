@@ -172,8 +172,10 @@ def paper_figures(index: RoadIndex, report: PaperReport) -> list[tuple[str, Traj
         stem = "fig13_lane_change" if exp.kind == "lane_change" else "fig14_turn"
         suffix = ("" if exp.sensors == "perfect" else f"_{exp.sensors}") + (
             "_loop" if exp.calibration == "loop" else "")
-        title = (f"{exp.title}, {exp.sensors} sensors, {exp.calibration} calibration: trial 1 "
-                 f"({first.trial.description}), seed {first.trial.seed}")
+        said = [f"{exp.sensors} sensors", f"{exp.calibration} calibration"]  # unless the title says it already
+        extra = "".join(f", {w}" for w, key in zip(said, (exp.sensors, exp.calibration), strict=True)
+                        if key not in exp.title)
+        title = f"{exp.title}{extra}: trial 1 ({first.trial.description}), seed {first.trial.seed}"
         view = _turn_view(truth) if exp.kind == "turn" else None
         out.append((f"{stem}{suffix}.png", TrajectoryFigure(
             title, truth.front_x_m, truth.front_y_m, series, np.array(fixes, dtype=np.float64).reshape(-1, 2),
