@@ -13,6 +13,12 @@ the run stops by itself at the end of the simulated time. Every loop is bounded 
 process are sampled with psutil; CPU is also taken over the simulated run alone (sim time 0 to the end), which is
 what the per-OBU cost (CPU seconds per simulated second per OBU) is computed from.
 
+The common epoch lies :func:`start_lead_s` after the router is up, time for every process (RSUs and workers) to
+start. A **late start** (the last process ready after the first CAN frame's time) is reported
+(``realtime.late_start_s``) and not held against the OBUs: each worker is told the time the last process became
+ready and notes its frame counters once it has caught up from there (:mod:`cvis.loadtest_worker`); the frames
+before, and each vehicle's reports computed before, are left out of the real-time verdict (:func:`judge_start`).
+
 Times: ``epoch_ns`` / receive times are UTC ns (the common clock); ``*_s`` seconds.
 """
 
@@ -32,15 +38,16 @@ from typing import Any, Literal
 
 import psutil
 
-from cvis.loadtest_report import ProcessStats, build_report, late_after_ms
+from cvis.loadtest_report import ProcessStats, build_report, late_after_ms, real_time_verdict
 from cvis.loadtest_worker import ObuSpec, WorkerProcess, WorkerSpec
-from cvis.scoring import PositionError, RunScore
+from cvis.scoring import PositionError, RunScore, latency_stats
 from cvis.system import DaemonProcess, ExitInfo, System, SystemConfig, SystemRunError, load_actuations
 from cvis.termination import sigterm_raises
 from protocol.status import Heartbeat
 
 __all__ = ["CAN_RATE_RANGE_HZ", "LoadSystem", "LoadTestConfig", "LoadTestResult", "PreparedWorld", "Progress",
-           "WorldWriter", "default_obus_per_worker", "run_loadtest", "simulated_world", "write_json"]
+           "WorldWriter", "default_obus_per_worker", "judge_start", "run_loadtest", "simulated_world", "start_lead_s",
+           "verdict_text", "write_json"]
 
 log = logging.getLogger(__name__)
 
@@ -142,6 +149,64 @@ class LoadSystem(System):
 
 
 # --- the run --------------------------------------------------------------------------------------------------------
+
+
+START_S_PER_PROCESS = 0.9
+"""Seconds of start lead per process that must start (each RSU, each worker), measured from spawn to the "running"
+line in the logs of ``cvis loadtest --road-db road_db/data/ring.json --vehicles 10 --duration 15`` on 2 cores (10
+RSUs and 4 workers, 14 processes spawned at once): with other work on the machine (load average 7) the RSUs were
+running 6.2-6.9 s after their spawn, the workers (they import more) 11.2-11.6 s after: 11.6 s / 14 = 0.83 s per
+process, rounded up; on a quiet machine 5.2-5.4 s and 6.6-6.8 s (0.49 s per process). The old lead (1 s per worker,
+RSUs not counted: 8.5 s there) started 1.0-2.6 s late."""
+START_S_PER_OBU = 0.05
+"""Seconds of start lead per hosted OBU (each worker starts its OBUs one after the other; there a worker with 3 OBUs
+was ready 0.3 s after one with 1, with 4 workers in parallel)."""
+
+
+def start_lead_s(processes: int, obus: int) -> float:
+    """How long after the router is up the common epoch lies: 3 s plus :data:`START_S_PER_PROCESS` for every
+    process that must start (RSUs and workers) plus :data:`START_S_PER_OBU` per OBU."""
+    return 3.0 + START_S_PER_PROCESS * processes + START_S_PER_OBU * obus
+
+
+def verdict_text(holds: bool, why: list[str], late_start_s: float = 0.0) -> str:
+    """The verdict in words: ``holds real time`` or ``NOT real time: <why>``, after ``late start 1.7 s: ...`` when
+    the start was late (the frames and reports before it caught up are then not judged)."""
+    text = "holds real time" if holds else "NOT real time: " + "; ".join(why)
+    if late_start_s > 0.0:
+        text = f"late start {late_start_s:.1f} s: judged from when it caught up: {text}"
+    return text
+
+
+def judge_start(realtime: dict[str, Any], late_start_s: float, loops: Mapping[str, Mapping[str, Any]],
+                worker_vehicles: Mapping[str, tuple[str, ...]], ready_ns: int,
+                reports: list[tuple[int, int, str, int]]) -> None:
+    """Put the start into the report's ``realtime`` section (in place) and judge it anew: ``late_start_s`` (0: in
+    time), and after a late start the CAN frames each worker got before it caught up (``start_frames_sent`` /
+    ``start_frames_late`` of its loop statistics, noted at ``caught_up_ns``) and the reports (``(received_ns,
+    t_ns, vehicle, seq)``) computed before their worker caught up (before ``ready_ns``, when the last process was
+    ready, for a worker that never did) are left out of the late frames and of the report lag p99; ``verdict`` is
+    the verdict in words (:func:`verdict_text`)."""
+    realtime["late_start_s"] = round(late_start_s, 3)
+    if late_start_s > 0.0:
+        sent = sum(int(lp.get("start_frames_sent", 0)) for lp in loops.values())
+        late = sum(int(lp.get("start_frames_late", 0)) for lp in loops.values())
+        judged_from = {vid: int(loops.get(w, {}).get("caught_up_ns", ready_ns))
+                       for w, vids in worker_vehicles.items() for vid in vids}
+        lags = [rx - t for rx, t, vid, _ in reports if t >= judged_from.get(vid, ready_ns)]
+        frames = max(int(realtime.get("can_frames_sent") or 0) - sent, 0)
+        late_frames = max(int(realtime.get("can_frames_late") or 0) - late, 0)
+        p99 = latency_stats(lags).p99_ms
+        realtime.update({
+            "start_frames_left_out": sent, "start_late_frames_left_out": late,
+            "start_reports_left_out": len(reports) - len(lags),
+            "can_frames_sent": frames, "can_frames_late": late_frames,
+            "can_late_pct": 100.0 * late_frames / frames if frames else None,
+            "report_lag_p99_ms": p99 if math.isfinite(p99) else None})
+        holds, why = real_time_verdict(realtime, realtime["criteria"])
+        realtime["holds_real_time"], realtime["not_real_time_because"] = holds, why
+    realtime["verdict"] = verdict_text(bool(realtime["holds_real_time"]), list(realtime["not_real_time_because"]),
+                                       late_start_s)
 
 
 def default_obus_per_worker(vehicles: int, cores: int | None = None) -> int:
@@ -311,6 +376,11 @@ def _run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] |
                   on_message: Callable[[str], None] | None, world: WorldWriter) -> LoadTestResult:
     say = on_message or (lambda _m: None)
     run_dir = cfg.work_dir / "run"
+    if world is simulated_world:  # the simulation takes a while (~50 s for hundreds of cars): say so first
+        say(f"simulating {cfg.vehicles} vehicles for {cfg.duration_s:g} s on "
+            f"{cfg.road_db or 'the bundled corridor'} ...")
+    else:
+        say(f"writing the world for up to {cfg.vehicles} vehicles with an OBU, {cfg.duration_s:g} s ...")
     t_sim = time.monotonic()
     prepared = world(cfg, run_dir)
     n_vehicles = prepared.vehicles if prepared.vehicles is not None else cfg.vehicles
@@ -337,7 +407,7 @@ def _run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] |
         raise ValueError("no vehicle crosses a loop within the run: nothing to load-test")
     per_worker = cfg.obus_per_worker or default_obus_per_worker(len(hinted))
     n_workers = -(-len(hinted) // per_worker)
-    lead_s = 4.0 + 1.0 * n_workers + 0.05 * len(hinted)
+    lead_s = start_lead_s(len(index.db.rsus) + n_workers, len(hinted))
     max_runtime_s = lead_s + cfg.duration_s + 60.0
     system = LoadSystem(SystemConfig(run_dir=prepared.run_dir, road_db=prepared.road_db, vehicle_ids=hinted,
                                      lead_s=lead_s, report_rate_hz=cfg.report_rate_hz, log_dir=cfg.work_dir / "logs",
@@ -348,6 +418,11 @@ def _run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] |
     marked = False
     try:
         system.start(say)
+        ready_ns = time.time_ns()  # every process is ready (System.start measured the late start just before)
+        if system.late_start_s > 0.0:  # judge the frames from here on (cvis.loadtest_worker)
+            ready_ns = system.wall_ns(system.run.first_frame_s) + round(system.late_start_s * 1e9)
+            for w in system.workers:
+                w.judge_from_ns.value = ready_ns
         sampler.sample(system.pids())
         col = system.collector
         if col is None:
@@ -390,12 +465,12 @@ def _run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] |
               "rsus": len(system.rsus), "report_rate_hz": cfg.report_rate_hz, "can_rate_hz": cfg.can_rate_hz,
               "worker_tick_s": cfg.worker_tick_s, "can_bus": cfg.can_bus, "zenoh_mode": cfg.zenoh_mode,
               "road_db": str(prepared.road_db), **dict(prepared.options), "run_dir": str(prepared.run_dir)}
+    reports = [(r.received_ns, r.report.t_ns, r.report.vehicle_id, r.report.seq) for r in col.reports]
+    loops = system.loop_stats()
     report = build_report(config=config, score=score, actuations=load_actuations(prepared.run_dir),
-                          calibrations_received=calib,
-                          reports=[(r.received_ns, r.report.t_ns, r.report.vehicle_id, r.report.seq)
-                                   for r in col.reports],
-                          final_status=final, processes=procs, offset_ns=system.offset_ns,
-                          worker_loops=system.loop_stats())
+                          calibrations_received=calib, reports=reports, final_status=final, processes=procs,
+                          offset_ns=system.offset_ns, worker_loops=loops)
+    judge_start(report["realtime"], system.late_start_s, loops, system.worker_vehicles, ready_ns, reports)
     return LoadTestResult(report, score, [(t - k[1]) / 1e6 for k, t in first.items()], exits)
 
 

@@ -4,7 +4,6 @@ is a typer app holding only it, for ``cvis.cli.run(app, argv)``). The wiring is 
 
 from __future__ import annotations
 
-import functools
 import math
 import sys
 import tempfile
@@ -29,10 +28,11 @@ from cvis.loadtest import Progress as LoadProgress
 from cvis.loadtest_plots import write_plots, write_sweep_plots
 from cvis.loadtest_report import REAL_TIME_CRITERIA
 from cvis.loadtest_sumo import sumo_world
-from cvis.loadtest_sweep import parse_sizes, run_sweep
+from cvis.loadtest_sweep import parse_sizes, run_sweep, sweep_failure
 from cvis.sim_run import SystemRunError
 
-__all__ = ["HOLDS_REAL_TIME", "app", "loadtest", "parse_lanes", "report_table", "sweep_table"]
+__all__ = ["HOLDS_REAL_TIME", "RING_DB", "app", "loadtest", "parse_lanes", "report_table", "size_hint",
+           "sweep_table"]
 
 _C = REAL_TIME_CRITERIA
 HOLDS_REAL_TIME = (
@@ -43,6 +43,17 @@ HOLDS_REAL_TIME = (
     f"overflows.")
 
 app = typer.Typer(add_completion=False, no_args_is_help=False)
+
+RING_DB = Path("road_db/data/ring.json")
+"""The bundled ring database (about 400 cars at once; the corridor about 30 per 80 s signal cycle), from the repo."""
+
+
+def size_hint(message: str, road_db: Path | None, sumo: str | None) -> str:
+    """``message`` (a world that cannot host the traffic) with, on the bundled corridor, where large sizes fit."""
+    if road_db is not None or sumo is not None or "cars fit" not in message:
+        return message
+    return (f"{message}; for large sizes use --road-db {RING_DB} (about 400 cars at once; the corridor takes about "
+            "30 cars per 80 s signal cycle)")
 
 
 def _f(value: Any, unit: str = "", digits: int = 2) -> str:
@@ -62,9 +73,15 @@ def report_table(report: dict[str, Any]) -> Table:
     t.add_row("calibrations sent / received / applied",
               f"{cal['sent']} / {cal['received']} / {cal['applied']} (actuations {cal['actuations']})")
     t.add_row("calibrations lost", str(cal["lost"]))
-    t.add_row("crossings correct / missed / wrong / ambiguous",
-              f"{assoc['correct']} / {assoc['missed']} / {assoc['wrong']} / {assoc['ambiguous']} "
-              f"(of {assoc['crossings']}, missed {_f(assoc['missed_pct'], ' %', 1)})")
+    undecided = assoc.get("undecided") or 0
+    t.add_row("own crossings correct / missed",
+              f"{assoc['correct']} / {assoc['missed']} of {assoc['crossings']} "
+              f"(missed {_f(assoc['missed_pct'], ' %', 1)})"
+              + (f", {undecided} after the end undecided" if undecided else ""))
+    t.add_row("others' crossings wrongly accepted / ambiguous decisions", f"{assoc['wrong']} / {assoc['ambiguous']}")
+    for rsu_id, row in sorted(report.get("loss", {}).get("calibrations", {}).get("per_rsu", {}).items()):
+        if row.get("lost"):  # only the RSUs that lost any (the JSON has every RSU)
+            t.add_row(f"calibrations lost from {rsu_id}", f"{row['lost']} of {row['sent']}")
     for key, label in (("actuation_to_obu", "latency actuation -> OBUs (every OBU that heard it)"),
                        ("actuation_to_collector", "latency actuation -> collector"),
                        ("actuation_to_rsu_put", "  of which actuation -> RSU's put"),
@@ -82,6 +99,13 @@ def report_table(report: dict[str, Any]) -> Table:
         t.add_row(f"{status}: across p50/p95/max m, lane %",
                   " / ".join(_f(row["across"][k]) for k in ("p50_m", "p95_m", "max_m"))
                   + f", {_f(row['lane_correct_pct'], ' %', 2)}")
+    for row in report.get("by_distance", []):  # bins of distance since the last calibration (JSON's by_distance)
+        if not row["n"]:
+            continue
+        span = (f"{row['from_m']:g}-{row['to_m']:g} m" if row["to_m"] is not None else f">= {row['from_m']:g} m")
+        t.add_row(f"since calibration {span}",
+                  f"along / across p95 {_f(row['along']['p95_m'])} / {_f(row['across']['p95_m'])} m, "
+                  f"lane {_f(row['lane_correct_pct'], ' %', 1)} (n {row['n']})")
     pos = report["loss"]["positions"]
     t.add_row("positions published / received (loss)",
               f"{pos['published']} / {pos['received']} ({_f(pos['loss_pct'], ' %', 3)})")
@@ -92,10 +116,17 @@ def report_table(report: dict[str, Any]) -> Table:
     t.add_row("OBU cost: CPU ms per simulated s per OBU (workers)", _f(rt["obu_cpu_ms_per_sim_s"], " ms", 2))
     t.add_row("CPU cores used by all processes during the run", _f(rt["cpu_cores_used"], "", 2))
     t.add_row("real-time factor (sim s / wall s)", _f(rt["real_time_factor"], "", 3))
+    late = rt.get("late_start_s") or 0.0
+    t.add_row("late start (last process ready after the first CAN frame's time)",
+              "no" if not late else f"{late:.1f} s: {rt.get('start_frames_left_out', 0)} CAN frames "
+              f"({rt.get('start_late_frames_left_out', 0)} late) and {rt.get('start_reports_left_out', 0)} "
+              "reports before it caught up not judged")
     t.add_row("holds real time (report lag p99, CAN frames > 50 ms late, worker overruns)",
               f"{'yes' if rt['holds_real_time'] else 'NO'} ({_f(rt['report_lag_p99_ms'], ' ms', 1)}, "
               f"{rt['can_frames_late']} of {rt['can_frames_sent']}, max {_f(rt['can_late_max_ms'], ' ms', 1)}, "
               f"{rt['worker_overruns']} of {rt['worker_turns']} turns)")
+    if rt.get("verdict"):
+        t.add_row("verdict", rt["verdict"])
     return t
 
 
@@ -116,7 +147,10 @@ def sweep_table(sweep: dict[str, Any]) -> Table:
                   _f(r["lane_correct_pct"]),
                   f"{_f(r.get('obu_calibration_latency_p99_ms'), '', 1)} / "
                   f"{_f(r['calibration_latency_p99_ms'], '', 1)}",
-                  "yes" if r["holds_real_time"] else "NO")
+                  ("yes" if r["holds_real_time"] else "NO")
+                  + (f" (late start {r['late_start_s']:.1f} s)" if r.get("late_start_s") else ""))
+    if any(f"--road-db {RING_DB}" in str(r.get("error") or "") for r in sweep["rows"]):
+        t.caption = f"sizes that do not fit on the corridor: use --road-db {RING_DB} (about 400 cars at once)"
     return t
 
 
@@ -252,8 +286,15 @@ def loadtest(
                 console.print(message)
 
             world = simulated_world if sumo is None else sumo_world(sumo)
+
+            def run_one(c: LoadTestConfig, progress: Any, message: Any) -> LoadTestResult:
+                try:
+                    return run_loadtest(c, progress, message, world=world)
+                except ValueError as exc:  # on the corridor: name the database large sizes fit on
+                    raise ValueError(size_hint(str(exc), road_db, sumo)) from None
+
             if sizes is None:
-                result: LoadTestResult = run_loadtest(cfg, on_progress, say, world=world)
+                result: LoadTestResult = run_one(cfg, on_progress, say)
             else:
                 def on_start(k: int, of: int, n: int) -> None:
                     bar.reset(task, total=duration, info="starting")
@@ -264,14 +305,15 @@ def loadtest(
                     if row["obus"] is None:
                         console.print(f"  {row['vehicles']} vehicles: {row['error']}")
                     else:
-                        console.print(f"  {row['vehicles']} vehicles: "
-                                      f"{'holds real time' if row['holds_real_time'] else 'NOT real time'} "
+                        verdict = row.get("verdict") or ("holds real time" if row["holds_real_time"]
+                                                         else "NOT real time")
+                        console.print(f"  {row['vehicles']} vehicles: {verdict} "
                                       f"(RTF {_f(row['real_time_factor'], '', 3)}, lag p99 "
                                       f"{_f(row['report_lag_p99_ms'], ' ms', 1)}, "
                                       f"{_f(row['obu_cpu_ms_per_sim_s'], ' ms', 2)} CPU per sim s per OBU)")
 
                 swept = run_sweep(sizes, cfg, on_start=on_start, on_done=on_done, on_progress=on_progress,
-                                  on_message=say, run=functools.partial(run_loadtest, world=world))
+                                  on_message=say, run=run_one)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     except SystemRunError as exc:
@@ -286,8 +328,11 @@ def loadtest(
             write_json(swept, out)
             console.print(f"sweep: {out}")
         if plot is not None:
-            for p in write_sweep_plots(swept["rows"], plot):
+            for p in write_sweep_plots(swept, plot):
                 console.print(f"plot: {p}")
+        failure = sweep_failure(swept)
+        if failure is not None:  # nothing ran at all: an error, not a result
+            raise CliError(failure, exit_code=1)
         return
     Console().print(report_table(result.report))
     if out is not None:

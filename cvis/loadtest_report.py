@@ -23,8 +23,9 @@ import numpy as np
 from cvis.scoring import Actuation, LatencyStats, PositionError, RunScore, latency_stats
 from protocol.status import Heartbeat
 
-__all__ = ["DISTANCE_BINS_M", "REAL_TIME_CRITERIA", "REPORT_SECTIONS", "ProcessStats", "build_report", "distance_rows",
-           "error_row", "finite", "late_after_ms", "position_loss", "real_time_criteria", "real_time_verdict"]
+__all__ = ["DISTANCE_BINS_M", "REAL_TIME_CRITERIA", "REPORT_SECTIONS", "WORST_VEHICLES", "ProcessStats", "build_report",
+           "calibration_loss_by_rsu", "distance_rows", "error_row", "finite", "late_after_ms", "position_loss",
+           "real_time_criteria", "real_time_verdict", "status_answers"]
 
 REPORT_SECTIONS = ("config", "calibration", "association", "latency_ms", "accuracy", "by_distance", "loss",
                    "processes", "realtime")
@@ -32,6 +33,10 @@ REPORT_SECTIONS = ("config", "calibration", "association", "latency_ms", "accura
 
 DISTANCE_BINS_M = (0.0, 25.0, 50.0, 100.0, 150.0, 200.0, 300.0, 500.0, math.inf)
 """Edges of the distance-since-calibration bins, m."""
+
+WORST_VEHICLES = 10
+"""How many vehicles ``loss.positions.per_vehicle.worst`` lists (those with the most reports lost)."""
+
 
 def late_after_ms(worker_tick_s: float) -> float:
     """When a CAN frame counts as late: one worker turn (``worker_tick_s``, the longest a frame waits on its bus
@@ -143,16 +148,55 @@ def position_loss(published: Mapping[str, int], last_seq: Mapping[str, int],
     """Position reports lost between the OBUs and the collector: ``published[vid]`` reports put by each OBU by its
     final status answer, whose newest had the envelope seq ``last_seq[vid]`` (0: unknown, every report counts);
     ``received``: ``(vehicle_id, seq)`` of every report the collector got. Only those up to that seq are counted
-    as received: reports put after the status answer are not in its count and must not hide a loss."""
+    as received: reports put after the status answer are not in its count and must not hide a loss.
+
+    ``per_vehicle``: how many vehicles have a published count, how many lost reports, the largest loss (reports and
+    %), the vehicles whose reports arrived though they gave no count (their loss is unknown), and the
+    :data:`WORST_VEHICLES` with the most lost (published / received / lost each), so the report stays small at
+    hundreds of vehicles (``vehicles_with_loss`` names them all)."""
     got: dict[str, int] = {}
     for vid, seq in received:
         last = last_seq.get(vid, 0)
         if not last or seq <= last:
             got[vid] = got.get(vid, 0) + 1
     pub, rx = sum(published.values()), sum(got.get(v, 0) for v in published)
+    rows: list[dict[str, Any]] = [
+        {"vehicle_id": v, "published": n, "received": got.get(v, 0), "lost": n - got.get(v, 0),
+         "loss_pct": 100.0 * (n - got.get(v, 0)) / n} for v, n in sorted(published.items()) if got.get(v, 0) < n]
+    worst = sorted(rows, key=lambda r: (-r["lost"], r["vehicle_id"]))[:WORST_VEHICLES]
     return {"published": pub, "received": rx, "lost": max(pub - rx, 0),
             "loss_pct": 100.0 * max(pub - rx, 0) / pub if pub else None,
-            "vehicles_with_loss": sorted(v for v, n in published.items() if got.get(v, 0) < n)}
+            "vehicles_with_loss": [r["vehicle_id"] for r in rows],
+            "per_vehicle": {"vehicles": len(published), "with_loss": len(rows),
+                            "lost_max": max((r["lost"] for r in rows), default=0),
+                            "loss_pct_max": max((r["loss_pct"] for r in rows), default=0.0),
+                            "received_unpublished": sorted(set(got) - set(published)), "worst": worst}}
+
+
+def calibration_loss_by_rsu(sent: Mapping[str, int], received: Mapping[str, int]) -> dict[str, dict[str, Any]]:
+    """Per RSU: calibrations ``sent`` (its ``messages_sent`` counter summed over its runs; None: no status) and
+    ``received`` by the collector (distinct loop and actuation time), ``lost`` the difference (None without a
+    count of sent, 0 when more arrived than were counted sent: those came after its status answer)."""
+    out: dict[str, dict[str, Any]] = {}
+    for rsu in sorted(set(sent) | set(received)):
+        n_sent, n_rx = sent.get(rsu), received.get(rsu, 0)
+        out[rsu] = {"sent": n_sent, "received": n_rx, "lost": max(n_sent - n_rx, 0) if n_sent is not None else None}
+    return out
+
+
+def status_answers(final_status: Mapping[str, Heartbeat | None]) -> dict[str, dict[str, Any]]:
+    """Per daemon kind (the heartbeat's role; for one that did not answer, its process name's prefix, ``rsu`` or
+    ``obu``, else ``other``): status queries ``asked`` at the end of the run, ``answered``, and who did not."""
+    out: dict[str, dict[str, Any]] = {}
+    for name, hb in sorted(final_status.items()):
+        kind = hb.role if hb is not None else next((k for k in ("rsu", "obu") if name.startswith(k)), "other")
+        row = out.setdefault(kind, {"asked": 0, "answered": 0, "unanswered": []})
+        row["asked"] += 1
+        if hb is not None:
+            row["answered"] += 1
+        else:
+            row["unanswered"].append(name)
+    return out
 
 
 def build_report(*, config: Mapping[str, Any], score: RunScore, actuations: Sequence[Actuation],
@@ -166,6 +210,10 @@ def build_report(*, config: Mapping[str, Any], score: RunScore, actuations: Sequ
     clock (``offset_ns`` earlier); ``worker_loops``: each worker's loop statistics (:mod:`cvis.loadtest_worker`),
     with ``calibration_rx_us``, the arrival - actuation time of every calibration each hosted OBU heard
     (``latency_ms.actuation_to_obu``).
+    ``loss`` per stream: ``calibrations.per_rsu`` (:func:`calibration_loss_by_rsu`), ``positions.per_vehicle``
+    (:func:`position_loss`), ``status`` the status answers per daemon kind (:func:`status_answers`).
+    ``association``: ``crossings == correct + missed`` (``missed_pct`` of those), ``undecided`` the crossings too
+    near the end to tell (in neither), ``wrong`` / ``unknown`` accepted crossings of no own actuation.
     ``realtime.holds_real_time`` is :func:`real_time_verdict`; ``realtime.obu_cpu_ms_per_sim_s`` the workers' CPU
     over the simulated run per simulated second per hosted OBU (ms).
     """
@@ -180,11 +228,11 @@ def build_report(*, config: Mapping[str, Any], score: RunScore, actuations: Sequ
     }
     wrong = [{"vehicle_id": s.vehicle_id, "loop_id": w[0], "t_s": w[1], "caused_by": list(w[2])}
              for s in score.association.values() for w in s.wrong]
-    crossings = sum(s.own for s in score.association.values())
+    crossings = score.crossings  # == correct + missed (cvis.scoring.AssociationScore)
     association: dict[str, Any] = {
         "crossings": crossings, "correct": score.correct, "missed": score.missed, "wrong": score.wrong,
         "ambiguous": sum(c["calibrations_ambiguous"] for c in obu_counts.values()),
-        "unknown": sum(len(s.unknown) for s in score.association.values()),
+        "unknown": score.unknown, "undecided": score.undecided,
         "missed_pct": 100.0 * score.missed / crossings if crossings else None, "wrong_items": wrong,
     }
     lags_ns = [rx - t for rx, t, _, _ in reports]
@@ -205,8 +253,12 @@ def build_report(*, config: Mapping[str, Any], score: RunScore, actuations: Sequ
         "positions": position_loss({vid: c["reports_published"] for vid, c in obu_counts.items()},
                                    {vid: c.get("last_report_seq", 0) for vid, c in obu_counts.items()},
                                    [(vid, seq) for _, _, vid, seq in reports]),
-        "calibrations": {"expected": len(expected), "received": len(got & expected), "lost": len(expected - got)},
+        "calibrations": {"expected": len(expected), "received": len(got & expected), "lost": len(expected - got),
+                         "per_rsu": calibration_loss_by_rsu(
+                             {rsu: c["messages_sent"] for rsu, c in score.counts.rsu.items()},
+                             score.calibrations_by_rsu)},
         "unanswered_status": list(score.counts.unanswered),
+        "status": status_answers(final_status),
     }
     procs = {p.name: {"pid": p.pid, "cpu_pct": finite(p.cpu_pct), "cpu_s": p.cpu_s, "rss_max_mb": p.rss_max_mb,
                       "obus": p.obus, "run_cpu_pct": finite(p.run_cpu_pct), "run_cpu_s": p.run_cpu_s,

@@ -4,7 +4,9 @@
 sub-directory, and gathers one row of figures per size (:func:`sweep_row`) plus every full report into one
 JSON-able dict (:data:`SWEEP_KEYS`). A size the world cannot host (``ValueError``) or a run that fails
 (:class:`cvis.sim_run.SystemRunError`) is recorded with its error and the sweep goes on. ``largest_real_time`` is
-the largest size whose run held real time (:data:`cvis.loadtest_report.REAL_TIME_CRITERIA`).
+the largest size whose run held real time (:data:`cvis.loadtest_report.REAL_TIME_CRITERIA`);
+:func:`sweep_failure` says why when no size could run at all (the CLI then exits 1; sizes that ran but did not hold
+real time are a result).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from cvis.loadtest import LoadTestConfig, LoadTestResult, Progress, run_loadtest
 from cvis.loadtest_report import real_time_criteria
 from cvis.sim_run import SystemRunError
 
-__all__ = ["MAX_SIZES", "SWEEP_KEYS", "parse_sizes", "run_sweep", "sweep_row"]
+__all__ = ["MAX_SIZES", "SWEEP_KEYS", "parse_sizes", "run_sweep", "sweep_failure", "sweep_row"]
 
 SWEEP_KEYS = ("criteria", "sizes", "rows", "reports", "largest_real_time")
 """The top-level keys of :func:`run_sweep`'s result."""
@@ -67,6 +69,7 @@ def sweep_row(vehicles: int, report: Mapping[str, Any] | None, error: str | None
         "worker_overruns": rt.get("worker_overruns"), "obu_cpu_ms_per_sim_s": rt.get("obu_cpu_ms_per_sim_s"),
         "cpu_cores_used": rt.get("cpu_cores_used"), "holds_real_time": bool(rt.get("holds_real_time")),
         "not_real_time_because": rt.get("not_real_time_because", []),
+        "late_start_s": rt.get("late_start_s"), "verdict": rt.get("verdict"),
         "lost": _get(report, "calibration", "lost"), "actuations": _get(report, "calibration", "actuations"),
         "wrong": _get(report, "association", "wrong"), "missed_pct": _get(report, "association", "missed_pct"),
         "ambiguous": _get(report, "association", "ambiguous"),
@@ -75,6 +78,16 @@ def sweep_row(vehicles: int, report: Mapping[str, Any] | None, error: str | None
         "lane_correct_pct": _get(report, "accuracy", "tracking", "lane_correct_pct"),
     })
     return row
+
+
+def sweep_failure(sweep: Mapping[str, Any]) -> str | None:
+    """Why no size of ``sweep`` (:func:`run_sweep`'s result) could run, naming each size's error; None when at
+    least one ran (whether it held real time or not)."""
+    rows = sweep.get("rows", [])
+    if not rows or any(r.get("obus") is not None for r in rows):
+        return None
+    errors = [f"{r['vehicles']} vehicles: {r.get('error') or 'no result'}" for r in rows]
+    return f"no size of the sweep could run ({len(rows)} tried): " + "; ".join(errors)
 
 
 def run_sweep(sizes: Sequence[int], base: LoadTestConfig, *,

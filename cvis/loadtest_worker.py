@@ -16,6 +16,11 @@ A turn that takes longer than ``tick_s`` is an overrun (counted; the next turn s
 statistics go to ``stats_path`` (JSON) at the end. Frames delivered more than ``late_after_s`` after their time are
 counted ``feed_late_frames`` in each OBU's status.
 
+A late start (the parent sets ``judge_from_ns``, the time the last process of the run became ready, once it knows
+it): the worker notes its OBUs' frame counters (``start_frames_sent`` / ``start_frames_late`` in the statistics, at
+``caught_up_ns``) at the first turn after a turn that began after that time and did not overrun, i.e. once the
+backlog of the late start is delivered; the report judges the frames from there on (:mod:`cvis.loadtest_report`).
+
 The mid-run state-file writes are at most one a minute per OBU (``state_interval_s``): each is two fsyncs that
 stall every OBU of the worker; the final write at the end is kept.
 """
@@ -31,11 +36,15 @@ import threading
 import time
 from dataclasses import dataclass
 from multiprocessing.context import SpawnContext, SpawnProcess
+from multiprocessing.sharedctypes import Synchronized
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from cvis.heap import freeze_startup_heap
 from cvis.system import DaemonProcess, ExitInfo, SystemRunError
+
+if TYPE_CHECKING:
+    from obu.daemon import ObuDaemon
 
 __all__ = ["ObuSpec", "WorkerProcess", "WorkerSpec", "worker_main"]
 
@@ -81,9 +90,10 @@ def _say(path: str, text: str) -> None:
         f.write(text + "\n")
 
 
-def worker_main(spec: WorkerSpec) -> None:
+def worker_main(spec: WorkerSpec, judge_from_ns: Synchronized[int] | None = None) -> None:
     """The body of a worker process: open one zenoh session, start every OBU, step them in turn until SIGTERM /
-    SIGINT or ``max_runtime_s``, close them (state files written) and the session."""
+    SIGINT or ``max_runtime_s``, close them (state files written) and the session. ``judge_from_ns``: shared with
+    the parent, 0 until a late start is known (module docstring)."""
     import zenoh
 
     from cvis.collector import client_config
@@ -110,6 +120,7 @@ def worker_main(spec: WorkerSpec) -> None:
     hub = FeedHub(late_after_ns=round(spec.late_after_s * 1e9))
     loop = _LoopStats(spec.tick_s)
     rx_us: list[int] = []
+    start_mark: dict[str, int] = {}
     with zenoh.open(client_config(spec.endpoint, spec.zenoh_mode)) as session:
         daemons = [ObuDaemon(s, session, index, profile, feed_opener=hub.open_feed, poll_can=True) for s in settings]
         started: list[ObuDaemon] = []
@@ -127,8 +138,12 @@ def worker_main(spec: WorkerSpec) -> None:
                 profiler = cProfile.Profile(time.thread_time)
                 profiler.enable()
             loop.begin()
+            prev_turn: tuple[int, bool] | None = None  # the previous turn's start (UTC ns) and whether it overran
             while not stop.is_set() and time.monotonic() < deadline:
-                t0, c0 = time.monotonic(), time.thread_time()
+                t0, c0, t0_ns, overruns = time.monotonic(), time.thread_time(), time.time_ns(), loop.overruns
+                if (not start_mark and judge_from_ns is not None and judge_from_ns.value and prev_turn is not None
+                        and prev_turn[0] >= judge_from_ns.value and not prev_turn[1]):
+                    start_mark = _frame_totals(daemons, t0_ns)
                 if spec.can_bus == "virtual":
                     hub.pump()
                 for d, f in feeds:
@@ -137,6 +152,7 @@ def worker_main(spec: WorkerSpec) -> None:
                 for d, _ in feeds:  # the turn's reports together: zenoh batches them (obu.report_outbox)
                     d.flush_reports()
                 stop.wait(loop.turn(t0, time.monotonic(), time.thread_time() - c0))
+                prev_turn = (t0_ns, loop.overruns > overruns)
             loop.end()
             # every hosted OBU's arrival - actuation time of the calibrations it heard (the report's delivery latency)
             rx_us = [ns // 1000 for d in daemons for ns in d.calibration_rx_latencies_ns]
@@ -148,9 +164,16 @@ def worker_main(spec: WorkerSpec) -> None:
                 d.close()
             hub.close()
     if spec.stats_path is not None:
-        Path(spec.stats_path).write_text(json.dumps({**loop.as_dict(), "calibration_rx_us": rx_us}) + "\n",
-                                         encoding="utf-8")
+        stats = {**loop.as_dict(), **start_mark, "calibration_rx_us": rx_us}
+        Path(spec.stats_path).write_text(json.dumps(stats) + "\n", encoding="utf-8")
     _say(spec.log_path, f"worker {spec.name} stopped: {loop.as_dict()}")
+
+
+def _frame_totals(daemons: list[ObuDaemon], now_ns: int) -> dict[str, int]:
+    """The CAN frames the OBUs got so far and how many of them late (a late start's, :func:`worker_main`)."""
+    counters = [d.feed.counters for d in daemons if d.feed is not None]
+    return {"caught_up_ns": now_ns, "start_frames_sent": sum(c.get("feed_frames_sent", 0) for c in counters),
+            "start_frames_late": sum(c.get("feed_late_frames", 0) for c in counters)}
 
 
 class _LoopStats:
@@ -210,6 +233,8 @@ class WorkerProcess(DaemonProcess):
         self.spec = spec
         self._ctx = ctx
         self.process: SpawnProcess | None = None
+        self.judge_from_ns: Synchronized[int] = ctx.Value("q", 0)
+        """Set by the parent on a late start: judge the frames from this UTC ns on (module docstring)."""
         self._sent_at: float | None = None
         self._sent: int | None = None
 
@@ -219,7 +244,8 @@ class WorkerProcess(DaemonProcess):
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log_start = self.log_path.stat().st_size if self.log_path.exists() else 0
         self.expected_down = False
-        process = self._ctx.Process(target=worker_main, args=(self.spec,), name=self.name, daemon=True)
+        process = self._ctx.Process(target=worker_main, args=(self.spec, self.judge_from_ns), name=self.name,
+                                    daemon=True)
         process.start()  # kept only once started: stop() joins it
         self.process = process
         self.starts += 1

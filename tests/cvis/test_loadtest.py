@@ -65,7 +65,7 @@ def test_the_report_has_every_section_and_the_table_is_printed(outcome: Outcome)
     assert "2 RSUs and 10 OBUs in 2 worker processes running" in outcome.proc.stderr
     # no terminal: progress as a plain line every 10 s of simulated time (a live bar on a terminal)
     assert sum(line.startswith("  sim time ") for line in outcome.proc.stderr.splitlines()) >= 2, outcome.proc.stderr
-    for name in ("accuracy_vs_distance.png", "calibration_latency.png"):
+    for name in ("accuracy_vs_distance.png", "calibration_latency.png", "processes.png", "summary.png"):
         assert (outcome.plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -76,7 +76,12 @@ def test_no_calibration_is_lost(outcome: Outcome) -> None:
     assert isinstance(cal["sent"], int) and cal["sent"] >= cal["actuations"], cal
     assert isinstance(cal["obu_received"], int) and cal["obu_received"] >= cal["actuations"], cal
     loss = _section(outcome, "loss")
-    assert loss["calibrations"] == {"expected": cal["actuations"], "received": cal["actuations"], "lost": 0}
+    calibrations = loss["calibrations"]
+    assert isinstance(calibrations, dict), loss
+    assert {k: calibrations[k] for k in ("expected", "received", "lost")} == {
+        "expected": cal["actuations"], "received": cal["actuations"], "lost": 0}
+    per_rsu = calibrations["per_rsu"]
+    assert set(per_rsu) == {"rsu_I1", "rsu_I2"} and all(r["lost"] == 0 for r in per_rsu.values()), per_rsu
     positions = loss["positions"]
     assert isinstance(positions, dict) and positions["published"] > 1000 and positions["lost"] == 0, positions
 
@@ -91,7 +96,9 @@ def test_no_obu_accepts_another_cars_crossing(outcome: Outcome) -> None:
 def test_tracking_reports_are_lane_level(outcome: Outcome) -> None:
     tracking = _section(outcome, "accuracy")["tracking"]
     assert isinstance(tracking, dict) and tracking["n"] > 200, tracking
-    assert tracking["lane_correct_pct"] >= 99.0, tracking
+    assert tracking["lane_correct_pct"] >= 99.5, tracking  # the goal
+    every = _section(outcome, "accuracy")["all"]  # degraded ones too: they claim a lane, if not lane-level
+    assert isinstance(every, dict) and every["lane_correct_pct"] >= 99.0, every
     assert tracking["across"]["max_m"] < 1.5 and tracking["along"]["max_m"] < 3.0, tracking
 
 

@@ -102,7 +102,10 @@ def test_too_many_cars_for_the_duration_names_one_that_fits() -> None:
     proc = subprocess.run([sys.executable, "-m", "cvis", "loadtest", "--vehicles", "10", "--duration", "30"],
                           capture_output=True, text=True, cwd=REPO, timeout=120, check=False)
     assert proc.returncode == 2, proc.stderr
-    assert proc.stderr.startswith("error: scenario 'load': only 8 of 10 cars fit in 30 s ("), proc.stderr  # one line
+    assert proc.stderr.startswith("simulating 10 vehicles for 30 s on the bundled corridor ...\n"), proc.stderr
+    error = proc.stderr.split("\n", 1)[1]
+    assert error.startswith("error: scenario 'load': only 8 of 10 cars fit in 30 s ("), proc.stderr
+    assert error.count("\n") == 1, proc.stderr  # one line
     assert "give a duration of at least 31 s" in proc.stderr and "at most about" not in proc.stderr
 
 
@@ -124,3 +127,28 @@ def test_an_output_directory_that_cannot_be_made_is_named_before_the_run(option:
     assert proc.stderr.startswith(f"error: {option} /proc/cvis-no-such-dir: cannot create the directory"), proc.stderr
     assert "simulated" not in proc.stdout + proc.stderr  # nothing ran (before, --plot failed after the whole run)
     assert time.monotonic() - t0 < 60.0
+
+
+def test_a_sweep_in_which_no_size_could_run_is_an_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Every size too large for the corridor: exit 1 with an ``error:`` line naming why (not 0 and "none"), each
+    failing size pointing at the ring database; what is being simulated is said before it starts."""
+    out = tmp_path / "sweep.json"
+    assert cvis_main(["loadtest", "--sweep", "300,400", "--duration", "10", "--work-dir", str(tmp_path / "w"),
+                      "--out", str(out)]) == 1
+    captured = capsys.readouterr()
+    (line,) = [ln for ln in captured.err.splitlines() if ln.startswith("error: ")]
+    assert line.startswith("error: no size of the sweep could run (2 tried): 300 vehicles: ValueError: scenario "
+                           "'load': only 3 of 300 cars fit in 10 s"), line
+    assert "400 vehicles: ValueError" in line and "--road-db road_db/data/ring.json" in line
+    assert "simulating 300 vehicles for 10 s on the bundled corridor ..." in captured.err
+    rows = json.loads(out.read_text(encoding="utf-8"))["rows"]  # the JSON is still written
+    assert all("--road-db road_db/data/ring.json" in r["error"] for r in rows), rows
+
+
+def test_sweep_failure_is_only_when_nothing_ran() -> None:
+    from cvis.loadtest_sweep import sweep_failure
+
+    ran_not_real_time = {**sweep_row(10, None), "obus": 10, "holds_real_time": False}
+    assert sweep_failure({"rows": [sweep_row(400, None, "ValueError: x"), ran_not_real_time]}) is None
+    assert sweep_failure({"rows": [sweep_row(400, None, "ValueError: x")]}) == (
+        "no size of the sweep could run (1 tried): 400 vehicles: ValueError: x")

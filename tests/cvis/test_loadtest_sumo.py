@@ -56,8 +56,8 @@ def test_an_invalid_sumo_config_is_a_clear_error(tmp_path: Path) -> None:
     bad = tmp_path / "bad.sumocfg"
     bad.write_text("<configuration><input><net-file value='missing.net.xml'/></input></configuration>")
     proc = _cli("--sumo", str(bad), "--duration", "10", "--work-dir", str(tmp_path / "w"), timeout_s=60.0)
-    assert proc.returncode == 2 and proc.stderr.strip().startswith("error: ") and "missing.net.xml" in proc.stderr, \
-        proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]  # after the line saying what it is doing
+    assert proc.returncode == 2 and last.startswith("error: ") and "missing.net.xml" in last, proc.stderr
 
 
 def _sumo_cli(cwd: Path, *args: str) -> subprocess.CompletedProcess[str]:
