@@ -92,6 +92,7 @@ class Collector:
         self._raw: list[tuple[int, str, bytes]] = []
         self._raw_latest: dict[str, tuple[int, str, bytes]] = {}
         self._latest: dict[str, PositionReport] = {}
+        self._fresh_lags_ns: list[int] = []
         self.calibrations: list[ReceivedCalibration] = []
         self._bad = 0
         self._last_bad = ""
@@ -173,14 +174,23 @@ class Collector:
     @property
     def latest(self) -> dict[str, PositionReport]:
         """The newest report of each vehicle (by ``vehicle_id``)."""
-        for _t_ns, _key, data in self._raw_latest.values():
+        for rx_ns, _key, data in self._raw_latest.values():
             try:
                 rep = decode_position_report(data)
             except ProtocolError:
                 continue  # counted when the reports are decoded
             self._latest[rep.vehicle_id] = rep
+            self._fresh_lags_ns.append(rx_ns - rep.t_ns)
         self._raw_latest = {}
         return self._latest
+
+    def take_fresh_lags_ns(self) -> list[int]:
+        """Arrival minus computation time (ns, common clock) of each vehicle's newest report that :attr:`latest`
+        decoded since the previous call: a sample of the current report lag for a progress line, at no decoding
+        cost beyond :attr:`latest`'s."""
+        self.latest  # noqa: B018 -- decodes what arrived since
+        lags, self._fresh_lags_ns = self._fresh_lags_ns, []
+        return lags
 
     @property
     def bad(self) -> int:

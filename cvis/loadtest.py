@@ -31,6 +31,7 @@ import math
 import multiprocessing
 import os
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +39,7 @@ from typing import Any, Literal
 
 import psutil
 
-from cvis.loadtest_report import ProcessStats, build_report, late_after_ms, real_time_verdict
+from cvis.loadtest_report import ProcessStats, build_report, late_after_ms, late_share_pct, real_time_verdict
 from cvis.loadtest_worker import ObuSpec, WorkerProcess, WorkerSpec
 from cvis.scoring import PositionError, RunScore, latency_stats
 from cvis.system import DaemonProcess, ExitInfo, System, SystemConfig, SystemRunError, load_actuations
@@ -112,6 +113,14 @@ class LoadSystem(System):
             except (OSError, ValueError):
                 out[name] = {}
         return out
+
+    def live_frames(self) -> tuple[int, int]:
+        """CAN frames every worker's OBUs got so far and how many late (as the workers last wrote them)."""
+        sent = late = 0
+        for w in self.workers:
+            sent += w.frames[0]
+            late += w.frames[1]
+        return sent, late
 
     @property
     def workers(self) -> list[WorkerProcess]:
@@ -296,7 +305,9 @@ def simulated_world(cfg: LoadTestConfig, run_dir: Path) -> PreparedWorld:
 
 @dataclass(frozen=True)
 class Progress:
-    """One progress line: sim seconds elapsed, reports/s received over the last tick, calibrations so far."""
+    """One progress line: sim seconds elapsed, reports/s received over the last tick, calibrations so far, and how
+    the run keeps up: the CAN frames delivered late over the last few seconds (%, None before any frame) and the p99
+    lag of the newest report of each vehicle that arrived over the last tick (ms, None when none arrived)."""
 
     sim_s: float
     duration_s: float
@@ -304,6 +315,8 @@ class Progress:
     reports: int
     calibrations: int
     accepted_reports: int
+    late_frames_pct: float | None = None
+    report_lag_p99_ms: float | None = None
 
 
 @dataclass
@@ -360,6 +373,11 @@ class _ProcSampler:
                              obus.get(n, 0), self.cpu_s.get(n, 0.0) - self.mark_cpu_s.get(n, 0.0) if n in
                              self.mark_cpu_s else None, window_s)
                 for n, p in self.procs.items()]
+
+
+def _p99_ms(lags_ns: list[int]) -> float | None:
+    p99 = latency_stats(lags_ns).p99_ms
+    return None if math.isnan(p99) else p99
 
 
 def run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] | None = None,
@@ -430,6 +448,7 @@ def _run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] |
         end_s = system.run.duration_s + 0.5
         wall_deadline = time.monotonic() + lead_s + cfg.duration_s + 30.0
         last_n, last_t = 0, time.monotonic()
+        counts: deque[tuple[float, int, int]] = deque()  # (monotonic s, frames, late): the late share's window
         for _ in range(100_000):
             now_s = system.sim_s()
             if now_s >= end_s or time.monotonic() > wall_deadline:
@@ -443,9 +462,10 @@ def _run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] |
             t = time.monotonic()
             n = col.report_count
             if on_progress is not None:
+                tracking = sum(1 for r in col.latest.values() if r.status.value == "tracking")
                 on_progress(Progress(system.sim_s(), system.run.duration_s, (n - last_n) / max(t - last_t, 1e-3), n,
-                                     len(col.calibrations), sum(1 for r in col.latest.values()
-                                                                if r.status.value == "tracking")))
+                                     len(col.calibrations), tracking, late_share_pct(counts, t, system.live_frames()),
+                                     _p99_ms(col.take_fresh_lags_ns())))
             last_n, last_t = n, t
         sampler.sample(system.pids())
         procs = sampler.stats({w.name: len(system.worker_vehicles[w.name]) for w in system.workers})

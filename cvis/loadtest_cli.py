@@ -30,6 +30,7 @@ from cvis.loadtest_report import REAL_TIME_CRITERIA
 from cvis.loadtest_sumo import sumo_world
 from cvis.loadtest_sweep import parse_sizes, run_sweep, sweep_failure
 from cvis.sim_run import SystemRunError
+from cvis.termination import terminated
 
 __all__ = ["HOLDS_REAL_TIME", "RING_DB", "app", "loadtest", "parse_lanes", "report_table", "size_hint",
            "sweep_table"]
@@ -262,6 +263,7 @@ def loadtest(
                          lanes=parse_lanes(lanes) if lanes is not None else None, streams=streams, verbose=verbose,
                          can_bus=can_bus, worker_tick_s=worker_tick_ms / 1e3,
                          zenoh_mode="peer" if zenoh_mode == "peer" else "client")
+    reached_s = [0.0]  # simulated time reached, for the line an interruption prints
     try:
         with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
                       TimeElapsedColumn(), console=console, transient=True,
@@ -272,8 +274,10 @@ def loadtest(
             next_plain = [plain_every_s]
 
             def on_progress(p: LoadProgress) -> None:
+                reached_s[0] = max(p.sim_s, 0.0)
                 info = (f"{p.sim_s:5.1f} s  {p.reports_per_s:6.0f} reports/s  {p.calibrations} calibrations  "
-                        f"{p.accepted_reports} tracking")
+                        f"{p.accepted_reports} tracking  late frames {_f(p.late_frames_pct, ' %', 2)}  "
+                        f"lag p99 {_f(p.report_lag_p99_ms, ' ms', 0)}")
                 bar.update(task, completed=min(max(p.sim_s, 0.0), p.duration_s), info=info)
                 if not console.is_terminal:
                     if p.sim_s < next_plain[0] - plain_every_s:  # a new run of a sweep
@@ -318,6 +322,10 @@ def loadtest(
         raise CliError(str(exc)) from None
     except SystemRunError as exc:
         raise CliError(f"the system failed: {exc}") from None
+    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (cvis.termination): every process is stopped by now
+        console.print(f"interrupted ({'SIGTERM' if terminated() else 'Ctrl-C'}) at {reached_s[0]:.1f} s of "
+                      f"simulated time: every process stopped, no report written")
+        raise
     finally:
         if tmp is not None:
             tmp.cleanup()

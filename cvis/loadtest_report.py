@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -297,3 +298,16 @@ def build_report(*, config: Mapping[str, Any], score: RunScore, actuations: Sequ
     return {"config": dict(config), "calibration": calibration, "association": association, "latency_ms": latency,
             "accuracy": accuracy, "by_distance": distance_rows(every), "loss": loss, "processes": procs,
             "realtime": realtime}
+
+
+def late_share_pct(window: deque[tuple[float, int, int]], now_s: float, frames: tuple[int, int],
+                   span_s: float = 5.0) -> float | None:
+    """The late share (%) of the CAN frames delivered over the last ``span_s`` (``window`` keeps the counts seen,
+    ``frames`` = every worker's (frames, late) now); None before a frame is counted."""
+    window.append((now_s, *frames))
+    while len(window) > 2 and window[1][0] <= now_s - span_s:
+        window.popleft()
+    sent, late = frames[0] - window[0][1], frames[1] - window[0][2]
+    if sent <= 0:
+        return None if frames[0] <= 0 else 0.0
+    return 100.0 * max(late, 0) / sent

@@ -36,7 +36,7 @@ import threading
 import time
 from dataclasses import dataclass
 from multiprocessing.context import SpawnContext, SpawnProcess
-from multiprocessing.sharedctypes import Synchronized
+from multiprocessing.sharedctypes import Synchronized, SynchronizedArray
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
@@ -90,10 +90,12 @@ def _say(path: str, text: str) -> None:
         f.write(text + "\n")
 
 
-def worker_main(spec: WorkerSpec, judge_from_ns: Synchronized[int] | None = None) -> None:
+def worker_main(spec: WorkerSpec, judge_from_ns: Synchronized[int] | None = None,
+                frames: SynchronizedArray[int] | None = None) -> None:
     """The body of a worker process: open one zenoh session, start every OBU, step them in turn until SIGTERM /
     SIGINT or ``max_runtime_s``, close them (state files written) and the session. ``judge_from_ns``: shared with
-    the parent, 0 until a late start is known (module docstring)."""
+    the parent, 0 until a late start is known (module docstring). ``frames``: shared with the parent, the CAN frames
+    the OBUs got so far and how many late, written about once a second (the parent's progress line)."""
     import zenoh
 
     from cvis.collector import client_config
@@ -139,8 +141,13 @@ def worker_main(spec: WorkerSpec, judge_from_ns: Synchronized[int] | None = None
                 profiler.enable()
             loop.begin()
             prev_turn: tuple[int, bool] | None = None  # the previous turn's start (UTC ns) and whether it overran
+            next_count = 0.0  # when the shared frame counts are written next (monotonic s)
             while not stop.is_set() and time.monotonic() < deadline:
                 t0, c0, t0_ns, overruns = time.monotonic(), time.thread_time(), time.time_ns(), loop.overruns
+                if frames is not None and t0 >= next_count:
+                    totals = _frame_totals(daemons, t0_ns)
+                    frames[0], frames[1] = totals["start_frames_sent"], totals["start_frames_late"]
+                    next_count = t0 + 1.0
                 if (not start_mark and judge_from_ns is not None and judge_from_ns.value and prev_turn is not None
                         and prev_turn[0] >= judge_from_ns.value and not prev_turn[1]):
                     start_mark = _frame_totals(daemons, t0_ns)
@@ -235,6 +242,8 @@ class WorkerProcess(DaemonProcess):
         self.process: SpawnProcess | None = None
         self.judge_from_ns: Synchronized[int] = ctx.Value("q", 0)
         """Set by the parent on a late start: judge the frames from this UTC ns on (module docstring)."""
+        self.frames: SynchronizedArray[int] = ctx.Array("q", 2)
+        """Written by the worker about once a second: CAN frames its OBUs got so far, and how many late."""
         self._sent_at: float | None = None
         self._sent: int | None = None
 
@@ -244,7 +253,8 @@ class WorkerProcess(DaemonProcess):
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log_start = self.log_path.stat().st_size if self.log_path.exists() else 0
         self.expected_down = False
-        process = self._ctx.Process(target=worker_main, args=(self.spec, self.judge_from_ns), name=self.name,
+        process = self._ctx.Process(target=worker_main, args=(self.spec, self.judge_from_ns, self.frames),
+                                    name=self.name,
                                     daemon=True)
         process.start()  # kept only once started: stop() joins it
         self.process = process

@@ -10,6 +10,7 @@ car's crossing; a report flagged ``tracking`` (1-sigma across < 0.5 m) names the
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -64,7 +65,10 @@ def test_the_report_has_every_section_and_the_table_is_printed(outcome: Outcome)
     assert "calibrations lost" in outcome.proc.stdout and "real-time factor" in outcome.proc.stdout
     assert "2 RSUs and 10 OBUs in 2 worker processes running" in outcome.proc.stderr
     # no terminal: progress as a plain line every 10 s of simulated time (a live bar on a terminal)
-    assert sum(line.startswith("  sim time ") for line in outcome.proc.stderr.splitlines()) >= 2, outcome.proc.stderr
+    progress = [line for line in outcome.proc.stderr.splitlines() if line.startswith("  sim time ")]
+    assert len(progress) >= 2, outcome.proc.stderr
+    # how the run keeps up, live: the late share of the last seconds' CAN frames and the newest reports' lag
+    assert all(re.search(r"late frames \d+\.\d\d %  lag p99 \d+ ms", line) for line in progress), progress
     for name in ("accuracy_vs_distance.png", "calibration_latency.png", "processes.png", "summary.png"):
         assert (outcome.plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import json
+from collections import deque
 from typing import Any
 
-from cvis.loadtest_report import WORST_VEHICLES, build_report, position_loss
+from cvis.loadtest_report import WORST_VEHICLES, build_report, late_share_pct, position_loss
 from cvis.scoring import (
     AcceptedCrossing,
     Actuation,
@@ -130,3 +131,16 @@ def test_score_run_counts_distinct_calibrations_per_rsu() -> None:
     score = score_run(reports=[], calibrations=received, truth={}, actuations=[], offset_ns=OFFSET, t0_ns=T0,
                       final_status={}, retired_status={})
     assert score.calibrations_by_rsu == {"rsu_I1": 2, "rsu_I2": 1} and score.calibrations_received == 4
+
+
+def test_the_progress_lines_late_share_is_over_the_last_seconds_not_the_whole_run() -> None:
+    window: deque[tuple[float, int, int]] = deque()
+    assert late_share_pct(window, 0.0, (0, 0)) is None  # no frame yet
+    assert late_share_pct(window, 1.0, (1000, 500)) == 50.0  # a late start's backlog
+    assert late_share_pct(window, 2.0, (2000, 500)) == 25.0
+    for k in range(3, 12):  # caught up: no frame late from here on
+        share = late_share_pct(window, float(k), (1000 * k, 500))
+    assert share == 0.0  # the backlog is out of the 5 s window
+    assert late_share_pct(window, 12.0, (12_000, 510)) == 10 / 5000 * 100  # 10 late of the last 5 s's frames
+    assert len(window) <= 7  # the window is bounded
+    assert late_share_pct(window, 13.0, (12_000, 510)) == 10 / 4000 * 100  # no frame this second: 8 s to 13 s

@@ -59,9 +59,12 @@ def test_sigterm_mid_run_stops_every_child_and_removes_the_work_dir() -> None:
         assert len(children) >= 4, children  # the router, two RSUs, a worker (and the spawn helpers)
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=60.0)
+        rest = proc.stdout.read()
     finally:
         _reap(proc)
     assert rc == 143  # 128 + SIGTERM, after the cleanup
+    said = r"interrupted \(SIGTERM\) at [\d.]+ s of simulated time: every process stopped, no report written"
+    assert re.search(said, rest), rest
     assert _left_running(children) == []
     assert not work_dir.exists()
 
