@@ -3,7 +3,8 @@
 Each figure has two panels: the reckoned trajectories (one per method) over the true one, with the calibration
 points marked, in the local frame (x east, y north, metres); and the errors against the distance driven since
 the last calibration (metres), two components per method (e.g. x along the vehicle heading and y along the lane
-heading for the simulator trials, along- and cross-track for the real drive).
+heading for the simulator trials, along- and cross-track for the real drive). For ``cvis eval paper`` the
+trajectory is the row's first trial and the errors are every trial's, so that one trial does not stand for the row.
 """
 
 from __future__ import annotations
@@ -125,18 +126,27 @@ def plot_trajectory_figure(fig_data: TrajectoryFigure, path: str | Path) -> Path
     return out
 
 
-def _method_series(run: VehicleRun, truth: TruthSeries) -> MethodSeries:
-    """Reported front bumper rebuilt from the run's errors: the truth's front bumper plus the error rotated back
-    from the truth's vehicle-heading frame (the snapshot at or before each report, as :mod:`sim.closed_loop`
-    scores them); errors x (along the vehicle heading) and y (across it) against distance since calibration."""
+def _errors(run: VehicleRun) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """A run's distance since calibration and its errors x (along the vehicle heading) and y (across it), metres,
+    where it reported a position and had been calibrated."""
+    keep = np.isfinite(run.x_m) & np.isfinite(run.since_cal_m)
+    return run.since_cal_m[keep], run.x_m[keep], run.y_m[keep]
+
+
+def _method_series(runs: Sequence[VehicleRun], truth: TruthSeries) -> MethodSeries:
+    """The first run's reported front bumper rebuilt from its errors (the truth's front bumper plus the error
+    rotated back from the truth's vehicle-heading frame, the snapshot at or before each report, as
+    :mod:`sim.closed_loop` scores them); the errors of every run against distance since calibration."""
+    run = runs[0]
     pos = np.isfinite(run.x_m)
     t = run.t_ns[pos]
     j = np.clip(np.searchsorted(truth.t_ns, t, side="right") - 1, 0, len(truth) - 1)
     h = truth.heading_rad[j]
     ex, ey = run.x_m[pos], run.y_m[pos]
     fx, fy = truth.at(t, "front_x_m"), truth.at(t, "front_y_m")
+    d, ax, ay = (np.concatenate(parts) for parts in zip(*(_errors(r) for r in runs), strict=True))
     return MethodSeries(run.method, fx + np.cos(h) * ex - np.sin(h) * ey, fy + np.sin(h) * ex + np.cos(h) * ey,
-                        run.since_cal_m[pos], ex, ey)
+                        d, ax, ay)
 
 
 def _turn_view(truth: TruthSeries, half_m: float = 55.0) -> tuple[float, float, float, float] | None:
@@ -150,34 +160,40 @@ def _turn_view(truth: TruthSeries, half_m: float = 55.0) -> tuple[float, float, 
 
 
 def paper_figures(index: RoadIndex, report: PaperReport) -> list[tuple[str, TrajectoryFigure]]:
-    """(file name, figure) for the first trial of every simulator row whose runs were kept (``keep_plot_runs``):
-    ``fig13_lane_change*.png`` and ``fig14_turn*.png`` (suffix ``_realistic`` for the realistic-sensor rows,
-    ``_loop`` for the loop-calibration rows)."""
+    """(file name, figure) for every row whose runs were kept (``keep_plot_runs``): the first trial's trajectory
+    and every trial's errors. ``fig13_lane_change*.png`` and ``fig14_turn*.png`` (suffix ``_realistic`` for the
+    realistic-sensor rows, ``_loop`` for the loop-calibration rows), ``field1.png`` and ``field2.png``."""
     out = []
     for row in report.rows:
         exp = row.experiment
-        if exp.kind == "field" or not row.outcomes:
+        if not row.outcomes:
             continue
         first = row.outcomes[0]
         truth = first.truth
         if truth is None or not first.runs:
             continue
-        series = [_method_series(first.runs[m], truth) for m in ("paper", "ours") if m in first.runs]
+        series = [_method_series([o.runs[m] for o in row.outcomes if m in o.runs], truth)
+                  for m in ("paper", "ours") if m in first.runs]
         fixes = []
         for rec in next(iter(first.runs.values())).association:
             if rec.outcome == "correct":
                 loop = index.loop(rec.loop_id)
                 pose = index.pose_at(loop.section_id, loop.s_m, index.lane(loop.lane_id).centre_offset_m)
                 fixes.append((pose.x_m, pose.y_m))
-        stem = "fig13_lane_change" if exp.kind == "lane_change" else "fig14_turn"
-        suffix = ("" if exp.sensors == "perfect" else f"_{exp.sensors}") + (
-            "_loop" if exp.calibration == "loop" else "")
+        if exp.kind == "field":
+            name = f"{exp.key}.png"
+        else:
+            stem = "fig13_lane_change" if exp.kind == "lane_change" else "fig14_turn"
+            name = stem + ("" if exp.sensors == "perfect" else f"_{exp.sensors}") + (
+                "_loop" if exp.calibration == "loop" else "") + ".png"
         said = [f"{exp.sensors} sensors", f"{exp.calibration} calibration"]  # unless the title says it already
         extra = "".join(f", {w}" for w, key in zip(said, (exp.sensors, exp.calibration), strict=True)
                         if key not in exp.title)
-        title = f"{exp.title}{extra}: trial 1 ({first.trial.description}), seed {first.trial.seed}"
+        n = sum(1 for o in row.outcomes if o.runs)
+        title = (f"{exp.title}{extra}\ntrajectory: trial 1 ({first.trial.description}), seed {first.trial.seed}; "
+                 f"errors: {'the one trial' if n == 1 else f'all {n} trials'}")
         view = _turn_view(truth) if exp.kind == "turn" else None
-        out.append((f"{stem}{suffix}.png", TrajectoryFigure(
+        out.append((name, TrajectoryFigure(
             title, truth.front_x_m, truth.front_y_m, series, np.array(fixes, dtype=np.float64).reshape(-1, 2),
             "x (vehicle heading)", "y (across heading)", equal_aspect=exp.kind == "turn", view_xy_m=view)))
     return out

@@ -249,8 +249,9 @@ class LoadTestConfig:
     can_bus: str = "replay"
     """Each OBU's CAN bus: ``replay`` (its log as a python-can bus) or ``virtual`` (a feeder sends it onto a
     python-can virtual channel): :mod:`cvis.loadtest_worker`."""
-    zenoh_mode: Literal["client", "peer"] = "client"
-    """How the processes join zenoh: clients of the router, or peers connected to each other directly
+    zenoh_mode: Literal["client", "peer"] = "peer"
+    """How the processes join zenoh: peers connected to each other directly (the default: in every measured pair
+    of runs it fell behind less and took less CPU, README "Where it stands"), or clients of the router
     (:attr:`cvis.system.SystemConfig.zenoh_mode`)."""
     verbose: bool = False
     profile_dir: Path | None = None
@@ -326,6 +327,9 @@ class LoadTestResult:
     report: dict[str, Any]
     score: RunScore
     calibration_latencies_ms: list[float] = field(default_factory=list)
+    """Actuation -> collector of every calibration (ms)."""
+    obu_calibration_latencies_ms: list[float] = field(default_factory=list)
+    """Actuation -> arrival in the OBU's process of every delivery to an OBU (ms)."""
     exits: dict[str, ExitInfo] = field(default_factory=dict)
 
     @property
@@ -491,7 +495,8 @@ def _run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] |
                           calibrations_received=calib, reports=reports, final_status=final, processes=procs,
                           offset_ns=system.offset_ns, worker_loops=loops)
     judge_start(report["realtime"], system.late_start_s, loops, system.worker_vehicles, ready_ns, reports)
-    return LoadTestResult(report, score, [(t - k[1]) / 1e6 for k, t in first.items()], exits)
+    obu_ms = [int(us) / 1e3 for lp in loops.values() for us in lp.get("calibration_rx_us", ())]
+    return LoadTestResult(report, score, [(t - k[1]) / 1e6 for k, t in first.items()], obu_ms, exits)
 
 
 def write_json(report: Mapping[str, Any], path: Path) -> None:

@@ -190,10 +190,10 @@ def loadtest(
     can_bus: Annotated[str, typer.Option("--can-bus", help="each OBU's python-can bus: replay (its CAN log as a bus "
                                          "interface, paced by the clock) or virtual (a feeder thread per worker "
                                          "sends the log onto a virtual channel: what that hop costs)")] = "replay",
-    zenoh_mode: Annotated[str, typer.Option("--zenoh-mode", help="client: every process a client of the router "
-                                            "(each message takes the router hop); peer: RSUs, OBU workers and "
-                                            "the collector also listen on loopback and, told of each other by "
-                                            "the router, connect directly")] = "client",
+    zenoh_mode: Annotated[str, typer.Option("--zenoh-mode", help="peer (default): RSUs, OBU workers and the "
+                                            "collector also listen on loopback and, told of each other by the "
+                                            "router, connect directly; client: every process a client of the "
+                                            "router (each message takes the router hop)")] = "peer",
     streams: Annotated[str, typer.Option("--streams", help="auto | corridor | topology: the load scenario's "
                                          "streams (auto: the corridor's on the bundled corridor)")] = "auto",
     sweep: Annotated[str | None, typer.Option("--sweep", help="run these sizes in sequence, e.g. 10,50,100,200 "
@@ -262,7 +262,7 @@ def loadtest(
                          report_rate_hz=report_rate_hz, can_rate_hz=rate_hz,
                          lanes=parse_lanes(lanes) if lanes is not None else None, streams=streams, verbose=verbose,
                          can_bus=can_bus, worker_tick_s=worker_tick_ms / 1e3,
-                         zenoh_mode="peer" if zenoh_mode == "peer" else "client")
+                         zenoh_mode="client" if zenoh_mode == "client" else "peer")
     reached_s = [0.0]  # simulated time reached, for the line an interruption prints
     try:
         with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),

@@ -5,8 +5,9 @@ A JSON path is dotted keys into a report: ``"realtime.real_time_factor"``; a ``*
 child, ``+`` their sum (``"processes.*.rss_max_mb"``: the peak RSS of the biggest process); ``"a/b"`` is 100 a / b
 (a percentage). A key missing (older reports, failed sizes) leaves its series out: never an error.
 
-One run: ``accuracy_vs_distance.png``, ``calibration_latency.png`` (both latencies' percentiles, the histogram of
-actuation -> collector), ``processes.png`` (CPU and peak RSS per process), ``summary.png`` (:data:`SUMMARY_PANELS`).
+One run: ``accuracy_vs_distance.png``, ``calibration_latency.png`` (the latencies' percentiles; the distribution of
+actuation -> OBU, one per delivery to an OBU, and of actuation -> collector, one per calibration, against the
+10 ms goal), ``processes.png`` (CPU and peak RSS per process), ``summary.png`` (:data:`SUMMARY_PANELS`).
 A sweep: ``sweep.png`` (:data:`SWEEP_PANELS`, the cost of N) and ``sweep_more.png`` (:data:`SWEEP_MORE_PANELS`,
 what it does to the results) against N.
 """
@@ -159,6 +160,32 @@ def _no_data(ax: Any) -> None:
     ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes, color="grey")
 
 
+def plot_latency_distribution(ax: Any, obu_ms: Sequence[float], collector_ms: Sequence[float]) -> None:
+    """The share of deliveries later than each latency (log-log: the tail is what the goal is about), with the
+    goal's 10 ms and the 1 % a p99 allows."""
+    drawn = False
+    for values, label, colour in ((obu_ms, "actuation -> OBU (per delivery)", "C3"),
+                                  (collector_ms, "actuation -> collector (per calibration)", "C0")):
+        xs = sorted(max(float(v), 1e-3) for v in values)
+        if not xs:
+            continue
+        later = [1.0 - k / len(xs) for k in range(len(xs))]  # the share at or after each, so the largest is 1/n
+        ax.step(xs, later, where="post", color=colour, label=f"{label}, n={len(xs)}")
+        drawn = True
+    if not drawn:
+        _no_data(ax)
+        return
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.axvline(CALIBRATION_LATENCY_GOAL_MS, color="black", linestyle="--",
+               label=f"goal: p99 <= {CALIBRATION_LATENCY_GOAL_MS:g} ms")
+    ax.axhline(0.01, color="grey", linestyle=":", label="1 % (p99)")
+    ax.set_xlabel("latency (ms)")
+    ax.set_ylabel("share of deliveries at least this late")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+
+
 def _bar_panel(ax: Any, report: Mapping[str, Any], panel: Panel) -> bool:
     pts = [(label, v) for label, path in panel.series if (v := json_value(report, path)) is not None]
     ax.set_title(panel.title, fontsize=10)
@@ -178,14 +205,19 @@ def _bar_panel(ax: Any, report: Mapping[str, Any], panel: Panel) -> bool:
 
 def write_plots(result: LoadTestResult, out_dir: Path) -> list[Path]:
     """The PNGs of one run (:func:`write_report_plots`)."""
-    return write_report_plots(result.report, out_dir, result.calibration_latencies_ms)
+    return write_report_plots(result.report, out_dir, result.calibration_latencies_ms,
+                              result.obu_calibration_latencies_ms)
 
 
-def write_report_plots(report: Mapping[str, Any], out_dir: Path,
-                       calibration_latencies_ms: Sequence[float] = ()) -> list[Path]:
+CALIBRATION_LATENCY_GOAL_MS = 10.0
+"""The issue's goal for the calibration latency's p99, drawn on ``calibration_latency.png``."""
+
+
+def write_report_plots(report: Mapping[str, Any], out_dir: Path, calibration_latencies_ms: Sequence[float] = (),
+                       obu_calibration_latencies_ms: Sequence[float] = ()) -> list[Path]:
     """The PNGs of one run's report (module docstring; one without any data is not written).
-    ``calibration_latencies_ms``: actuation -> collector of every calibration, for the histogram (the report has
-    only the percentiles; the OBUs' own arrival times stay in the workers' statistics)."""
+    ``calibration_latencies_ms``: actuation -> collector of every calibration; ``obu_calibration_latencies_ms``:
+    actuation -> arrival in the OBU's process of every delivery to an OBU (the report has only their percentiles)."""
     plt = _pyplot()
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -208,7 +240,7 @@ def write_report_plots(report: Mapping[str, Any], out_dir: Path,
         axes[-1].set_xlabel("distance since calibration (m)")
         paths.append(_save(plt, fig, out_dir / "accuracy_vs_distance.png"))
     lats = [(label, path) for label, path in LATENCIES if json_value(report, f"{path}.n")]
-    if lats or calibration_latencies_ms:
+    if lats or calibration_latencies_ms or obu_calibration_latencies_ms:
         fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 8))
         keys, width = ("p50", "p95", "p99", "max"), 0.8 / 4
         for k, key in enumerate(keys):
@@ -222,14 +254,7 @@ def write_report_plots(report: Mapping[str, Any], out_dir: Path,
         ax1.legend(fontsize=8)
         if not lats:
             _no_data(ax1)
-        ax2.hist(list(calibration_latencies_ms) or [0.0], bins=40)
-        for key, style in zip(keys[:3], (":", "--", "-."), strict=True):
-            if (v := json_value(report, f"latency_ms.actuation_to_obu.{key}")) is not None:
-                ax2.axvline(v, color="C3", linestyle=style, label=f"actuation -> OBU {key} {v:.3g} ms")
-        ax2.set_xlabel("actuation -> collector latency (ms), one per calibration")
-        ax2.set_ylabel("calibrations")
-        if ax2.get_legend_handles_labels()[0]:
-            ax2.legend(fontsize=8)
+        plot_latency_distribution(ax2, obu_calibration_latencies_ms, calibration_latencies_ms)
         paths.append(_save(plt, fig, out_dir / "calibration_latency.png"))
     procs = {str(n): p for n, p in (report.get("processes") or {}).items() if isinstance(p, Mapping)}
     if procs:

@@ -159,8 +159,8 @@ def run_group(index: RoadIndex, plans: Sequence[ExperimentPlan], *, progress: Ca
               keep_runs: bool = False, models: dict[str, EcuModel] | None = None,
               profiles: dict[str, VehicleProfile] | None = None) -> list[Row]:
     """The rows of one row code (same trials): each world simulated once, replayed for both methods and every row
-    (ours carrying each row's learned calibration from trial to trial); ``keep_runs`` keeps the first trial's runs
-    and truth of the non-field rows (for plots). Progress: one tick per world and per OBU run."""
+    (ours carrying each row's learned calibration from trial to trial); ``keep_runs`` keeps every trial's runs and
+    the first trial's truth (for plots). Progress: one tick per world and per OBU run."""
     first = plans[0]
     for p in plans:
         if p.experiment.code != first.experiment.code or [t.seed for t in p.trials] != [t.seed for t in first.trials]:
@@ -190,7 +190,7 @@ def run_group(index: RoadIndex, plans: Sequence[ExperimentPlan], *, progress: Ca
         for p in plans:
             exp = p.experiment
             out = TrialOutcome(p.trials[i])
-            keep = keep_runs and trial.k == 0 and exp.kind != "field"
+            keep = keep_runs
             for method in METHODS:
                 prior = learned[exp.key]
                 params = {"car0": prior} if method == "ours" and prior is not None else None
@@ -205,7 +205,7 @@ def run_group(index: RoadIndex, plans: Sequence[ExperimentPlan], *, progress: Ca
                 if keep:
                     out.runs[method] = run
                 tick(f"{exp.key} trial {trial.k + 1} ({method})")
-            if keep:
+            if keep and trial.k == 0:
                 out.truth = truth
             outcomes[exp.key].append(out)
     return [build_row(p.experiment, p.base_seed, [t.seed for t in p.trials], outcomes[p.experiment.key])

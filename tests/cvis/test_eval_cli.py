@@ -95,9 +95,9 @@ def test_paper_plots_are_png_files(paper_run: tuple[subprocess.CompletedProcess[
     proc, out = paper_run
     assert proc.returncode == 0, proc.stderr
     names = sorted(p.name for p in (out / "plots").iterdir())
-    assert names == ["fig13_lane_change.png", "fig13_lane_change_loop.png", "fig13_lane_change_realistic.png",
-                     "fig13_lane_change_realistic_loop.png", "fig14_turn.png", "fig14_turn_loop.png",
-                     "fig14_turn_realistic.png", "fig14_turn_realistic_loop.png"]
+    assert names == ["field1.png", "field2.png", "fig13_lane_change.png", "fig13_lane_change_loop.png",
+                     "fig13_lane_change_realistic.png", "fig13_lane_change_realistic_loop.png", "fig14_turn.png",
+                     "fig14_turn_loop.png", "fig14_turn_realistic.png", "fig14_turn_realistic_loop.png"]
     for name in names:
         data = (out / "plots" / name).read_bytes()
         assert data.startswith(PNG_MAGIC) and len(data) > 20_000

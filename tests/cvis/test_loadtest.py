@@ -62,6 +62,7 @@ def test_the_report_has_every_section_and_the_table_is_printed(outcome: Outcome)
     assert set(outcome.report) == set(REPORT_SECTIONS)
     cfg = _section(outcome, "config")
     assert cfg["obus"] == 10 and cfg["workers"] == 2 and cfg["rsus"] == 2
+    assert cfg["zenoh_mode"] == "peer"  # the default (test_loadtest_start runs one as clients of the router)
     assert "calibrations lost" in outcome.proc.stdout and "real-time factor" in outcome.proc.stdout
     assert "2 RSUs and 10 OBUs in 2 worker processes running" in outcome.proc.stderr
     # no terminal: progress as a plain line every 10 s of simulated time (a live bar on a terminal)

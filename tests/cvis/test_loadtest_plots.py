@@ -15,12 +15,14 @@ import pytest
 
 from cvis.loadtest import LoadTestResult
 from cvis.loadtest_plots import (
+    CALIBRATION_LATENCY_GOAL_MS,
     LATENCIES,
     SUMMARY_PANELS,
     SWEEP_MORE_PANELS,
     SWEEP_PANELS,
     SWEEP_ROW_KEYS,
     json_value,
+    plot_latency_distribution,
     write_plots,
     write_report_plots,
     write_sweep_plots,
@@ -113,8 +115,26 @@ def test_one_run_writes_every_figure(tmp_path: Path) -> None:
     paths = write_report_plots(REPORT, tmp_path / "plots", [1.9, 2.5, 3.1, 3.7])
     _check_pngs(paths, RUN_PNGS)
     # the CLI's call: a LoadTestResult (the plots read its report and latencies only)
-    result = LoadTestResult(REPORT, cast(Any, None), [2.0, 3.0])
+    result = LoadTestResult(REPORT, cast(Any, None), [2.0, 3.0], [2.5, 3.5, 40.0])
     _check_pngs(write_plots(result, tmp_path / "cli"), RUN_PNGS)
+
+
+def test_theplot_latency_distribution_is_the_share_at_least_this_late_against_the_goal() -> None:
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots()
+    try:
+        plot_latency_distribution(ax, [12.0, 3.0, 0.0, 6.0], [2.0])
+        obu, collector = ax.lines[0], ax.lines[1]
+        assert list(obu.get_xdata()) == [1e-3, 3.0, 6.0, 12.0]  # 0 ms kept, at the log axis's floor
+        assert list(obu.get_ydata()) == [1.0, 0.75, 0.5, 0.25]  # the latest of n: 1/n of them at least that late
+        assert list(collector.get_xdata()) == [2.0] and list(collector.get_ydata()) == [1.0]
+        assert "n=4" in str(obu.get_label()) and "OBU" in str(obu.get_label())
+        goal = [line for line in ax.lines if "goal" in str(line.get_label())]
+        assert len(goal) == 1 and list(goal[0].get_xdata()) == [CALIBRATION_LATENCY_GOAL_MS] * 2
+        assert ax.get_xscale() == ax.get_yscale() == "log"
+    finally:
+        plt.close(fig)
 
 
 def test_a_report_missing_sections_plots_the_rest(tmp_path: Path) -> None:

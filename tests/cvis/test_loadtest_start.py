@@ -63,16 +63,20 @@ def test_an_on_time_start_keeps_the_verdict_and_says_zero() -> None:
 
 
 def test_a_forced_late_start_is_reported_and_not_held_against_the_obus(tmp_path: Path) -> None:
-    """A real run whose epoch is put 2 s before the router is up (every process then starts seconds late)."""
+    """A real run whose epoch is put 2 s before the router is up (every process then starts seconds late), its
+    processes clients of the router (the suite's other load test runs the default, peers)."""
     out = tmp_path / "r.json"
     code = ("import sys\nimport cvis.loadtest as lt\nlt.start_lead_s = lambda processes, obus: -2.0\n"
             "from cvis.cli import main\nsys.exit(main(sys.argv[1:]))\n")
     proc = subprocess.run([sys.executable, "-c", code, "loadtest", "--vehicles", "3", "--duration", "10", "--seed",
-                           "2", "--out", str(out), "--work-dir", str(tmp_path / "w")],
+                           "2", "--zenoh-mode", "client", "--out", str(out), "--work-dir", str(tmp_path / "w")],
                           capture_output=True, text=True, cwd=REPO, timeout=150, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "(late start)" in proc.stderr
-    rt = json.loads(out.read_text(encoding="utf-8"))["realtime"]
+    report = json.loads(out.read_text(encoding="utf-8"))
+    rt = report["realtime"]
+    assert report["config"]["zenoh_mode"] == "client"
+    assert report["calibration"]["lost"] == 0 and report["association"]["wrong"] == 0, report["association"]
     assert rt["late_start_s"] > 0.5, rt
     assert rt["start_frames_left_out"] >= rt["start_late_frames_left_out"] >= 0, rt
     assert rt["verdict"].startswith(f"late start {rt['late_start_s']:.1f} s: "), rt
