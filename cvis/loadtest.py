@@ -194,8 +194,9 @@ def judge_start(realtime: dict[str, Any], late_start_s: float, loops: Mapping[st
     time), and after a late start the CAN frames each worker got before it caught up (``start_frames_sent`` /
     ``start_frames_late`` of its loop statistics, noted at ``caught_up_ns``) and the reports (``(received_ns,
     t_ns, vehicle, seq)``) computed before their worker caught up (before ``ready_ns``, when the last process was
-    ready, for a worker that never did) are left out of the late frames and of the report lag p99; ``verdict`` is
-    the verdict in words (:func:`verdict_text`)."""
+    ready, for a worker that never did) are left out of the late frames and of the report lag p99 (not out of
+    ``can_late_max_ms``, the feeds' maximum over the whole run: the table says so); ``verdict`` is the verdict in
+    words (:func:`verdict_text`)."""
     realtime["late_start_s"] = round(late_start_s, 3)
     if late_start_s > 0.0:
         sent = sum(int(lp.get("start_frames_sent", 0)) for lp in loops.values())

@@ -124,7 +124,8 @@ def report_table(report: dict[str, Any]) -> Table:
               "reports before it caught up not judged")
     t.add_row("holds real time (report lag p99, CAN frames > 50 ms late, worker overruns)",
               f"{'yes' if rt['holds_real_time'] else 'NO'} ({_f(rt['report_lag_p99_ms'], ' ms', 1)}, "
-              f"{rt['can_frames_late']} of {rt['can_frames_sent']}, max {_f(rt['can_late_max_ms'], ' ms', 1)}, "
+              f"{rt['can_frames_late']} of {rt['can_frames_sent']}, max {_f(rt['can_late_max_ms'], ' ms', 1)}"
+              f"{' (the late start included)' if late else ''}, "
               f"{rt['worker_overruns']} of {rt['worker_turns']} turns)")
     if rt.get("verdict"):
         t.add_row("verdict", rt["verdict"])

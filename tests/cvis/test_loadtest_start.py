@@ -84,5 +84,6 @@ def test_a_forced_late_start_is_reported_and_not_held_against_the_obus(tmp_path:
     assert rt["can_late_pct"] is not None and rt["can_late_pct"] < 5.0, rt
     assert "│ late start (last" in proc.stdout and f"{rt['late_start_s']:.1f} s: " in proc.stdout, proc.stdout
     assert "│ verdict" in proc.stdout
+    assert "included" in proc.stdout  # the max late frame is the whole run's, the start's backlog in it: said so
     # the distance breakdown (the JSON's by_distance) in the table
     assert "│ since calibration 0-25 m" in proc.stdout and "along / across p95" in proc.stdout, proc.stdout
