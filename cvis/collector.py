@@ -92,7 +92,7 @@ class Collector:
         self._raw: list[tuple[int, str, bytes]] = []
         self._raw_latest: dict[str, tuple[int, str, bytes]] = {}
         self._latest: dict[str, PositionReport] = {}
-        self._fresh_lags_ns: list[int] = []
+        self._fresh_lags_ns: dict[str, int] = {}  # vehicle -> its newest decoded report's lag: bounded
         self.calibrations: list[ReceivedCalibration] = []
         self._bad = 0
         self._last_bad = ""
@@ -180,7 +180,7 @@ class Collector:
             except ProtocolError:
                 continue  # counted when the reports are decoded
             self._latest[rep.vehicle_id] = rep
-            self._fresh_lags_ns.append(rx_ns - rep.t_ns)
+            self._fresh_lags_ns[rep.vehicle_id] = rx_ns - rep.t_ns
         self._raw_latest = {}
         return self._latest
 
@@ -189,7 +189,7 @@ class Collector:
         decoded since the previous call: a sample of the current report lag for a progress line, at no decoding
         cost beyond :attr:`latest`'s."""
         self.latest  # noqa: B018 -- decodes what arrived since
-        lags, self._fresh_lags_ns = self._fresh_lags_ns, []
+        lags, self._fresh_lags_ns = list(self._fresh_lags_ns.values()), {}
         return lags
 
     @property

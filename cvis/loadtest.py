@@ -189,18 +189,27 @@ def verdict_text(holds: bool, why: list[str], late_start_s: float = 0.0) -> str:
 
 def judge_start(realtime: dict[str, Any], late_start_s: float, loops: Mapping[str, Mapping[str, Any]],
                 worker_vehicles: Mapping[str, tuple[str, ...]], ready_ns: int,
-                reports: list[tuple[int, int, str, int]]) -> None:
+                reports: list[tuple[int, int, str, int]], answered: set[str] | None = None) -> None:
     """Put the start into the report's ``realtime`` section (in place) and judge it anew: ``late_start_s`` (0: in
     time), and after a late start the CAN frames each worker got before it caught up (``start_frames_sent`` /
     ``start_frames_late`` of its loop statistics, noted at ``caught_up_ns``) and the reports (``(received_ns,
     t_ns, vehicle, seq)``) computed before their worker caught up (before ``ready_ns``, when the last process was
     ready, for a worker that never did) are left out of the late frames and of the report lag p99 (not out of
     ``can_late_max_ms``, the feeds' maximum over the whole run: the table says so); ``verdict`` is the verdict in
-    words (:func:`verdict_text`)."""
+    words (:func:`verdict_text`). ``answered``: the vehicles whose OBU answered the final status query, whose
+    frames alone the report's totals count (so only theirs are left out; None: every vehicle's)."""
     realtime["late_start_s"] = round(late_start_s, 3)
     if late_start_s > 0.0:
-        sent = sum(int(lp.get("start_frames_sent", 0)) for lp in loops.values())
-        late = sum(int(lp.get("start_frames_late", 0)) for lp in loops.values())
+        sent = late = 0
+        for lp in loops.values():
+            by_vehicle = lp.get("start_frames_by_vehicle")
+            if answered is not None and isinstance(by_vehicle, Mapping):
+                counted = [v for vid, v in by_vehicle.items() if vid in answered]
+                sent += sum(int(v[0]) for v in counted)
+                late += sum(int(v[1]) for v in counted)
+            else:
+                sent += int(lp.get("start_frames_sent", 0))
+                late += int(lp.get("start_frames_late", 0))
         judged_from = {vid: int(loops.get(w, {}).get("caught_up_ns", ready_ns))
                        for w, vids in worker_vehicles.items() for vid in vids}
         lags = [rx - t for rx, t, vid, _ in reports if t >= judged_from.get(vid, ready_ns)]
@@ -495,7 +504,8 @@ def _run_loadtest(cfg: LoadTestConfig, on_progress: Callable[[Progress], None] |
     report = build_report(config=config, score=score, actuations=load_actuations(prepared.run_dir),
                           calibrations_received=calib, reports=reports, final_status=final, processes=procs,
                           offset_ns=system.offset_ns, worker_loops=loops)
-    judge_start(report["realtime"], system.late_start_s, loops, system.worker_vehicles, ready_ns, reports)
+    answered = {hb.daemon_id for hb in final.values() if hb is not None and hb.role == "obu"}
+    judge_start(report["realtime"], system.late_start_s, loops, system.worker_vehicles, ready_ns, reports, answered)
     obu_ms = [int(us) / 1e3 for lp in loops.values() for us in lp.get("calibration_rx_us", ())]
     return LoadTestResult(report, score, [(t - k[1]) / 1e6 for k, t in first.items()], obu_ms, exits)
 

@@ -62,7 +62,8 @@ SUMMARY_PANELS = (
 
 SWEEP_PANELS = (
     _RTF, _LATE, Panel("CAN frame max late", "ms", (("max late", f"{_RT}.can_late_max_ms"),)),
-    Panel("position report -> collector", "ms", _pcts("latency_ms.report_to_collector"),
+    Panel("position report -> collector", "ms", (*_pcts("latency_ms.report_to_collector"),
+                                                  ("p99 judged (after a late start)", f"{_RT}.report_lag_p99_ms")),
           f"{_RT}.criteria.report_lag_p99_max_ms", log=True),
     Panel("actuation -> OBU", "ms", _pcts("latency_ms.actuation_to_obu"), log=True),
     Panel("actuation -> collector", "ms", _pcts("latency_ms.actuation_to_collector"), log=True),
@@ -93,7 +94,7 @@ LATENCIES = (("actuation -> OBU", "latency_ms.actuation_to_obu"),
 SWEEP_ROW_KEYS = {"realtime.real_time_factor": "real_time_factor", "realtime.can_late_pct": "can_late_pct",
              "realtime.can_late_max_ms": "can_late_max_ms", "realtime.cpu_cores_used": "cpu_cores_used",
              "realtime.obu_cpu_ms_per_sim_s": "obu_cpu_ms_per_sim_s",
-             "latency_ms.report_to_collector.p99": "report_lag_p99_ms",
+             "realtime.report_lag_p99_ms": "report_lag_p99_ms",
              "latency_ms.actuation_to_obu.p99": "obu_calibration_latency_p99_ms",
              "latency_ms.actuation_to_collector.p99": "calibration_latency_p99_ms",
              "calibration.actuations": "actuations", "calibration.lost": "lost", "association.wrong": "wrong",
@@ -170,7 +171,8 @@ def plot_latency_distribution(ax: Any, obu_ms: Sequence[float], collector_ms: Se
         if not xs:
             continue
         later = [1.0 - k / len(xs) for k in range(len(xs))]  # the share at or after each, so the largest is 1/n
-        ax.step(xs, later, where="post", color=colour, label=f"{label}, n={len(xs)}")
+        # "pre": between two samples the share at least so late is the later sample's
+        ax.step(xs, later, where="pre", color=colour, label=f"{label}, n={len(xs)}")
         drawn = True
     if not drawn:
         _no_data(ax)

@@ -303,10 +303,13 @@ def build_report(*, config: Mapping[str, Any], score: RunScore, actuations: Sequ
 def late_share_pct(window: deque[tuple[float, int, int]], now_s: float, frames: tuple[int, int],
                    span_s: float = 5.0) -> float | None:
     """The late share (%) of the CAN frames delivered over the last ``span_s`` (``window`` keeps the counts seen,
-    ``frames`` = every worker's (frames, late) now); None before a frame is counted."""
+    ``frames`` = every worker's (frames, late) now; on the first call, the share so far); None before a frame is
+    counted."""
     window.append((now_s, *frames))
     while len(window) > 2 and window[1][0] <= now_s - span_s:
         window.popleft()
+    if len(window) == 1:  # the first call: the share so far
+        return 100.0 * frames[1] / frames[0] if frames[0] > 0 else None
     sent, late = frames[0] - window[0][1], frames[1] - window[0][2]
     if sent <= 0:
         return None if frames[0] <= 0 else 0.0

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from multiprocessing.context import SpawnContext, SpawnProcess
 from multiprocessing.sharedctypes import Synchronized, SynchronizedArray
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from cvis.heap import freeze_startup_heap
 from cvis.system import DaemonProcess, ExitInfo, SystemRunError
@@ -150,7 +150,7 @@ def worker_main(spec: WorkerSpec, judge_from_ns: Synchronized[int] | None = None
                     next_count = t0 + 1.0
                 if (not start_mark and judge_from_ns is not None and judge_from_ns.value and prev_turn is not None
                         and prev_turn[0] >= judge_from_ns.value and not prev_turn[1]):
-                    start_mark = _frame_totals(daemons, t0_ns)
+                    start_mark = _frame_totals(daemons, t0_ns, per_vehicle=True)
                 if spec.can_bus == "virtual":
                     hub.pump()
                 for d, f in feeds:
@@ -176,11 +176,17 @@ def worker_main(spec: WorkerSpec, judge_from_ns: Synchronized[int] | None = None
     _say(spec.log_path, f"worker {spec.name} stopped: {loop.as_dict()}")
 
 
-def _frame_totals(daemons: list[ObuDaemon], now_ns: int) -> dict[str, int]:
-    """The CAN frames the OBUs got so far and how many of them late (a late start's, :func:`worker_main`)."""
-    counters = [d.feed.counters for d in daemons if d.feed is not None]
-    return {"caught_up_ns": now_ns, "start_frames_sent": sum(c.get("feed_frames_sent", 0) for c in counters),
-            "start_frames_late": sum(c.get("feed_late_frames", 0) for c in counters)}
+def _frame_totals(daemons: list[ObuDaemon], now_ns: int, per_vehicle: bool = False) -> dict[str, Any]:
+    """The CAN frames the OBUs got so far and how many of them late (a late start's, :func:`worker_main`);
+    ``per_vehicle`` adds them by vehicle (``start_frames_by_vehicle``: vehicle -> [frames, late])."""
+    counters = {d.vehicle_id: d.feed.counters for d in daemons if d.feed is not None}
+    out: dict[str, Any] = {
+        "caught_up_ns": now_ns, "start_frames_sent": sum(c.get("feed_frames_sent", 0) for c in counters.values()),
+        "start_frames_late": sum(c.get("feed_late_frames", 0) for c in counters.values())}
+    if per_vehicle:
+        out["start_frames_by_vehicle"] = {v: [c.get("feed_frames_sent", 0), c.get("feed_late_frames", 0)]
+                                          for v, c in counters.items()}
+    return out
 
 
 class _LoopStats:

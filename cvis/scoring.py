@@ -286,6 +286,7 @@ def score_association(
                 hit.add(id(found))
             else:
                 wrong.append((c.loop_id, t_s, found.vehicle_ids))
+                hit.add(id(found))  # one wrong acceptance however many provenances name it
         missed: list[tuple[str, float]] = []
         undecided: list[tuple[str, float]] = []
         for a in actuations:

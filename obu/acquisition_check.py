@@ -12,6 +12,9 @@ Proofs (``max_speed_mps`` and ``min_recross_s`` are the physical bounds, :class:
   zones' own lengths and ``slack_m``: no car covers that;
 * one loop actuated twice within ``min_recross_s``: a car leaves a loop and comes back to it only by a lap of the
   network or a U-turn, which takes longer (two messages of one actuation are one crossing: duplicates are skipped).
+  Not when the second actuation began less than ``min_reactuation_gap_s`` after the first ended (its off time,
+  else its actuation time): one vehicle does that too -- a detector's bounce (an RSU replaying a raw log does not
+  debounce), a truck and its trailer, a slow car's axles.
 
 Loops of adjacent lanes actuated at once are *not* proof: one car straddling the lane line actuates both.
 """
@@ -36,6 +39,8 @@ class OneVehicleBounds:
     """No road vehicle is faster (252 km/h)."""
     min_recross_s: float = 10.0
     """No car crosses one loop twice within this (a lap, a U-turn and back take longer)."""
+    min_reactuation_gap_s: float = 2.0
+    """A loop actuated again sooner than this after it was left may be one vehicle's (module docstring)."""
     slack_m: float = 10.0
     """Added to the distance one car may cover (detector timing, a loop's extent across lanes)."""
 
@@ -72,7 +77,9 @@ def other_vehicles_evidence(messages: Iterable[CalibrationMessage], index: RoadI
             if t_b - t_a > window_ns and j > i + 1:
                 break
             dt_s = (t_b - t_a) * 1e-9
-            if b.loop_id == a.loop_id and t_b - t_a < window_ns:
+            left_ns = a.off_time_ns if a.off_time_ns is not None else t_a
+            if (b.loop_id == a.loop_id and t_b - t_a < window_ns
+                    and t_b - left_ns >= round(bounds.min_reactuation_gap_s * 1e9)):
                 return (f"loop {a.loop_id} was actuated twice {dt_s:.2f} s apart (at {a.actuate_time_ns} and "
                         f"{b.actuate_time_ns} ns)")
             reach_m = bounds.max_speed_mps * dt_s + bounds.slack_m + a.zone.length_m + b.zone.length_m

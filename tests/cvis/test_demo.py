@@ -214,6 +214,29 @@ def test_collector_records_reports_counts_bad_payloads_and_gives_up_on_silent_da
     assert col.bad == 1 and "cvis/v1/calibration/e_link/lp_e_link_1" in col.last_bad
 
 
+def test_collector_samples_each_vehicles_newest_report_lag_for_the_progress_line() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    arrival_ns = T0 + OFFSET + 5_000_000_000  # every report "arrives" at sim 5 s
+    with router_process(endpoint), Collector(endpoint, clock_ns=lambda: arrival_ns) as col:
+        with zenoh.open(zenoh_config(ZenohSettings(mode="client", connect=[endpoint]))) as session:
+            sent = [_report(4.0, 1.0, 2.0), _report(4.5, 1.0, 2.0), _report(4.9, 1.0, 2.0, vid="van")]
+            pubs = {r.vehicle_id: declare_publisher(session, keys.position_key_for(r), keys.POSITION_QOS)
+                    for r in sent}
+            time.sleep(0.5)
+            for k, r in enumerate(sent):
+                pubs[r.vehicle_id].put(encode(r))
+                deadline = time.monotonic() + 5.0
+                while col.report_count < k + 1 and time.monotonic() < deadline:
+                    col.drain()
+                    time.sleep(0.02)
+                assert r.vehicle_id in col.latest  # read in between, as `cvis demo` reads it
+        # the newest of each vehicle since the last call, however often `latest` was read: car's at 4.5 s (0.5 s
+        # before the arrival), van's at 4.9 s; no more kept than one per vehicle
+        assert sorted(col.take_fresh_lags_ns()) == [100_000_000, 500_000_000]
+        assert col.take_fresh_lags_ns() == []  # nothing new since
+    assert col.report_count == 3
+
+
 @pytest.mark.parametrize("make", ["proc", "file"])
 def test_demo_checks_its_output_directory_before_any_stage(tmp_path: Path, make: str) -> None:
     """`cvis demo --out DIR` names `--out` when DIR cannot be made, and before stage 1 (it used to fail with a bare

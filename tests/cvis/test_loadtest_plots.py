@@ -128,6 +128,8 @@ def test_theplot_latency_distribution_is_the_share_at_least_this_late_against_th
         obu, collector = ax.lines[0], ax.lines[1]
         assert list(obu.get_xdata()) == [1e-3, 3.0, 6.0, 12.0]  # 0 ms kept, at the log axis's floor
         assert list(obu.get_ydata()) == [1.0, 0.75, 0.5, 0.25]  # the latest of n: 1/n of them at least that late
+        # between 6 and 12 ms one of the four is at least so late: the step takes the later sample's value
+        assert obu.get_drawstyle() == "steps-pre"
         assert list(collector.get_xdata()) == [2.0] and list(collector.get_ydata()) == [1.0]
         assert "n=4" in str(obu.get_label()) and "OBU" in str(obu.get_label())
         goal = [line for line in ax.lines if "goal" in str(line.get_label())]

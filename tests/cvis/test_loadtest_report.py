@@ -135,6 +135,7 @@ def test_score_run_counts_distinct_calibrations_per_rsu() -> None:
 
 def test_the_progress_lines_late_share_is_over_the_last_seconds_not_the_whole_run() -> None:
     window: deque[tuple[float, int, int]] = deque()
+    assert late_share_pct(deque(), 0.0, (400, 100)) == 25.0  # a first call: the share so far, not 0
     assert late_share_pct(window, 0.0, (0, 0)) is None  # no frame yet
     assert late_share_pct(window, 1.0, (1000, 500)) == 50.0  # a late start's backlog
     assert late_share_pct(window, 2.0, (2000, 500)) == 25.0

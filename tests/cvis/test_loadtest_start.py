@@ -54,6 +54,20 @@ def test_a_late_start_is_judged_from_when_it_caught_up() -> None:
     assert rt["verdict"].startswith("late start 1.7 s: ") and rt["verdict"].endswith("holds real time")
 
 
+def test_only_the_start_frames_of_obus_the_totals_count_are_left_out() -> None:
+    # b did not answer the final status query: the report's totals (22,500 frames, 10 late) hold a's alone, so
+    # b's backlog of 2,400 late frames must not be taken off them (it made the run look in time)
+    loops = {"worker00": {"caught_up_ns": 5, "start_frames_sent": 5000, "start_frames_late": 2440,
+                          "start_frames_by_vehicle": {"a": [2500, 40], "b": [2500, 2400]}}}
+    rt = _realtime(can_frames_sent=25000, can_frames_late=2450)
+    judge_start(rt, 1.0, loops, {"worker00": ("a", "b")}, 0, [], answered={"a"})
+    assert rt["start_frames_left_out"] == 2500 and rt["start_late_frames_left_out"] == 40
+    assert rt["can_frames_sent"] == 22500 and rt["can_frames_late"] == 2410
+    everyone = _realtime(can_frames_sent=25000, can_frames_late=2450)
+    judge_start(everyone, 1.0, loops, {"worker00": ("a", "b")}, 0, [], answered={"a", "b"})
+    assert everyone["can_frames_sent"] == 20000 and everyone["can_frames_late"] == 10
+
+
 def test_an_on_time_start_keeps_the_verdict_and_says_zero() -> None:
     rt = _realtime()
     judge_start(rt, 0.0, {}, {"worker00": ("a",)}, 0, [])

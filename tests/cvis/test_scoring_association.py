@@ -57,6 +57,14 @@ def test_two_accepted_crossings_of_one_actuation_count_it_once() -> None:
     _check(score, acts, accepted["a"])
 
 
+def test_two_accepted_crossings_of_another_cars_actuation_are_one_wrong_acceptance() -> None:
+    acts = [_act("lp_a", 10.0, "b")]
+    accepted = {"a": [_took("lp_a", 10.0), _took("lp_a", 10.001, rsu="rsu_I2")]}
+    score = score_association(["a", "b"], accepted, acts, OFFSET, t0_ns=T0)["a"]
+    assert score.wrong == (("lp_a", 10.0, ("b",)),) and score.unknown == (("lp_a", 10.001),)
+    _check(score, acts, accepted["a"])
+
+
 def test_a_shared_actuation_is_each_cars_own() -> None:
     acts = [_act("lp_a", 10.0, "a", "b")]
     accepted = {"a": [_took("lp_a", 10.0)]}

@@ -54,6 +54,20 @@ def test_one_loop_twice_within_the_recross_time_is_a_platoon() -> None:
     assert other_vehicles_evidence(msgs, INDEX, OneVehicleBounds(min_recross_s=1.5)) is None
 
 
+def test_a_loop_actuated_again_just_after_it_was_left_may_be_one_vehicle() -> None:
+    """A detector's bounce (20 ms) or a trailer (0.4 s after the tractor left the loop) is not a second car; the
+    same re-actuation seconds after the first car left is."""
+    off = T_NS + S // 2  # the first occupancy: 0.5 s
+    for gap_ns in (20_000_000, 400_000_000, 1_900_000_000):
+        msgs = [_msg("lp_e_link_0", T_NS).model_copy(update={"off_time_ns": off}), _msg("lp_e_link_0", off + gap_ns)]
+        assert other_vehicles_evidence(msgs, INDEX) is None, gap_ns
+    msgs = [_msg("lp_e_link_0", T_NS).model_copy(update={"off_time_ns": off}), _msg("lp_e_link_0", off + 2 * S)]
+    text = other_vehicles_evidence(msgs, INDEX)
+    assert text is not None and "actuated twice 2.50 s apart" in text
+    # without an off time the gap counts from the actuation: 1.9 s is not proof, 2 s is (the test above)
+    assert other_vehicles_evidence([_msg("lp_e_link_0", T_NS), _msg("lp_e_link_0", T_NS + 19 * S // 10)], INDEX) is None
+
+
 def test_a_far_pair_that_is_not_consecutive_is_found_through_its_neighbours() -> None:
     """A car straddling two lanes between the two far crossings does not hide them."""
     d_m = _distance_m("lp_e_link_0", "lp_e_drop_0")
