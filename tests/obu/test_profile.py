@@ -18,6 +18,7 @@ from obu.profile import (
     load_profile,
 )
 from obu.sample import MotionSample
+from tests.obu.profile_errors import profile_error
 
 SIM = builtin_profile_path("cvis_sim_car")
 SIM_DBC = SIM.parent / "cvis_sim_car.dbc"
@@ -32,12 +33,6 @@ def _variant(tmp_path: Path, old: str, new: str, *, base: Path = SIM) -> Path:
     path = tmp_path / "variant.toml"
     path.write_text(text)
     return path
-
-
-def _error(path: Path) -> str:
-    with pytest.raises(ProfileError) as info:
-        load_profile(path)
-    return str(info.value)
 
 
 @pytest.mark.parametrize("name", BUILTIN_PROFILES)
@@ -113,13 +108,13 @@ def test_unknown_builtin_name() -> None:
 
 
 def test_missing_file(tmp_path: Path) -> None:
-    msg = _error(tmp_path / "nope.toml")
+    msg = profile_error(tmp_path / "nope.toml")
     assert "nope.toml" in msg and "no such profile file" in msg
 
 
 def test_invalid_toml(tmp_path: Path) -> None:
     path = _variant(tmp_path, "rate_hz = 50.0", "rate_hz = = 50")
-    msg = _error(path)
+    msg = profile_error(path)
     assert "variant.toml" in msg and "invalid TOML" in msg
 
 
@@ -142,7 +137,7 @@ def test_invalid_toml(tmp_path: Path) -> None:
     ],
 )
 def test_schema_errors_name_the_field(tmp_path: Path, old: str, new: str, fields: list[str]) -> None:
-    msg = _error(_variant(tmp_path, old, new))
+    msg = profile_error(_variant(tmp_path, old, new))
     assert msg.startswith(str(tmp_path / "variant.toml"))
     for f in fields:
         assert f in msg
@@ -152,7 +147,7 @@ def test_speed_source_needs_its_signals(tmp_path: Path) -> None:
     path = _variant(tmp_path, 'speed_source = "rear_mean"', 'speed_source = "vehicle"', base=SIM)
     assert load_profile(path).trigger_message == "VEHICLE_SPEED"
     obd = builtin_profile_path("cvis_sim_car_obd")
-    msg = _error(_variant(tmp_path, 'speed_source = "vehicle"', 'speed_source = "front_left"', base=obd))
+    msg = profile_error(_variant(tmp_path, 'speed_source = "vehicle"', 'speed_source = "front_left"', base=obd))
     assert "speed_source: 'front_left' needs signals.wheel_speed_fl" in msg
 
 
@@ -162,11 +157,11 @@ def test_speed_source_signals_must_share_a_message(tmp_path: Path) -> None:
         'message = "WHEEL_SPEEDS"\nsignals = ["WHEEL_SPEED_RR"]',
         'message = "VEHICLE_SPEED"\nsignals = ["VEHICLE_SPEED"]',
     )
-    assert "must share one message" in _error(path)
+    assert "must share one message" in profile_error(path)
 
 
 def test_message_without_table_and_unused_table(tmp_path: Path) -> None:
-    msg = _error(_variant(tmp_path, "[messages.YAW_RATE]", "[messages.YAW_RATES]"))
+    msg = profile_error(_variant(tmp_path, "[messages.YAW_RATE]", "[messages.YAW_RATES]"))
     assert "signals.yaw_rate.message: 'YAW_RATE' has no [messages.YAW_RATE] table" in msg
     assert "messages: ['YAW_RATES'] not used" in msg
 
@@ -178,13 +173,13 @@ def test_both_steering_kinds_rejected(tmp_path: Path) -> None:
         '[signals.road_wheel_angle]\nmessage = "STEERING"\nsignals = '
         '["STEER_ANGLE"]\nunit = "deg"\nresolution = 0.1\n\n[signals.yaw_rate]',
     )
-    assert "steering_wheel_angle or road_wheel_angle, not both" in _error(path)
+    assert "steering_wheel_angle or road_wheel_angle, not both" in profile_error(path)
 
 
 def test_dbc_missing(tmp_path: Path) -> None:
     path = tmp_path / "p.toml"
     path.write_text(SIM.read_text())  # relative dbc_path now points into tmp_path
-    msg = _error(path)
+    msg = profile_error(path)
     assert "dbc_path: no such file" in msg and str(tmp_path / "cvis_sim_car.dbc") in msg
 
 
@@ -192,15 +187,15 @@ def test_dbc_unparseable(tmp_path: Path) -> None:
     (tmp_path / "cvis_sim_car.dbc").write_text("this is not a DBC file\n BO_ x")
     path = tmp_path / "p.toml"
     path.write_text(SIM.read_text())
-    assert "dbc_path: cannot load" in _error(path)
+    assert "dbc_path: cannot load" in profile_error(path)
 
 
 def test_names_checked_against_the_dbc(tmp_path: Path) -> None:
-    msg = _error(_variant(tmp_path, 'signals = ["YAW_RATE"]', 'signals = ["YAW_RATE_X"]'))
+    msg = profile_error(_variant(tmp_path, 'signals = ["YAW_RATE"]', 'signals = ["YAW_RATE_X"]'))
     assert "signals.yaw_rate.signals: message YAW_RATE has no signal 'YAW_RATE_X'" in msg
-    msg = _error(_variant(tmp_path, 'fault_signals = ["STEER_FAULT"]', 'fault_signals = ["FAULT"]'))
+    msg = profile_error(_variant(tmp_path, 'fault_signals = ["STEER_FAULT"]', 'fault_signals = ["FAULT"]'))
     assert "signals.steering_wheel_angle.fault_signals: message STEERING has no signal 'FAULT'" in msg
-    msg = _error(
+    msg = profile_error(
         _variant(
             tmp_path,
             '[messages.YAW_RATE]             # 0x120\nrate_hz = 50.0\nchecksum = "toyota"\ncounter_signal = "COUNTER"',
@@ -214,10 +209,10 @@ def test_message_missing_from_dbc(tmp_path: Path) -> None:
     text = 'message = "YAW_RATE"'
     path = _variant(tmp_path, text, 'message = "GYRO"')
     path.write_text(path.read_text().replace("[messages.YAW_RATE]", "[messages.GYRO]"))
-    msg = _error(path)
+    msg = profile_error(path)
     assert "messages.GYRO: no message 'GYRO' in cvis_sim_car.dbc" in msg
 
 
 def test_rate_checked_against_dbc_cycle_time(tmp_path: Path) -> None:
-    msg = _error(_variant(tmp_path, "rate_hz = 25.0", "rate_hz = 100.0"))
+    msg = profile_error(_variant(tmp_path, "rate_hz = 25.0", "rate_hz = 100.0"))
     assert "messages.VEHICLE_SPEED.rate_hz: 100.0 Hz disagrees with the DBC cycle time 40 ms" in msg

@@ -11,7 +11,8 @@ from typing import Any
 
 import pytest
 
-from obu.profile import BUILTIN_PROFILES, ProfileError, builtin_profile_path, find_profile, load_profile
+from obu.profile import BUILTIN_PROFILES, builtin_profile_path, find_profile, load_profile
+from tests.obu.profile_errors import profile_error
 
 
 def _toml_data(name: str) -> dict[str, Any]:
@@ -21,12 +22,6 @@ def _toml_data(name: str) -> dict[str, Any]:
 def _write_json(path: Path, data: dict[str, Any]) -> Path:
     path.write_text(json.dumps(data, indent=2), encoding="utf-8")
     return path
-
-
-def _error(path: Path) -> str:
-    with pytest.raises(ProfileError) as info:
-        load_profile(path)
-    return str(info.value)
 
 
 @pytest.mark.parametrize("name", BUILTIN_PROFILES)
@@ -56,22 +51,22 @@ def test_suffix_decides_the_format(tmp_path: Path) -> None:
     assert find_profile(str(_write_json(tmp_path / "car.json", data))).name == "cvis_sim_car"
     # JSON text in a file not ending in .json is read as TOML
     (tmp_path / "car.toml").write_text(json.dumps(data), encoding="utf-8")
-    assert "invalid TOML" in _error(tmp_path / "car.toml")
+    assert "invalid TOML" in profile_error(tmp_path / "car.toml")
 
 
 def test_invalid_json_names_line_and_column(tmp_path: Path) -> None:
     path = tmp_path / "bad.json"
     path.write_text('{\n  "name": "x",\n  "dbc_path": = "a.dbc"\n}\n', encoding="utf-8")
-    msg = _error(path)
+    msg = profile_error(path)
     assert msg.startswith(f"{path}: invalid JSON at line 3 column 15: ")
 
 
 def test_duplicate_key_and_non_object_rejected(tmp_path: Path) -> None:
     path = tmp_path / "dup.json"
     path.write_text('{"name": "a", "geometry": {"track_m": 1.5, "track_m": 1.6}}', encoding="utf-8")
-    assert _error(path) == f"{path}: invalid JSON: duplicate key 'track_m'"
+    assert profile_error(path) == f"{path}: invalid JSON: duplicate key 'track_m'"
     path.write_text("[1, 2]", encoding="utf-8")
-    assert "top level must be an object" in _error(path)
+    assert "top level must be an object" in profile_error(path)
 
 
 def test_json_schema_errors_name_file_and_field(tmp_path: Path) -> None:
@@ -80,7 +75,7 @@ def test_json_schema_errors_name_file_and_field(tmp_path: Path) -> None:
     data["signals"]["steering_wheel_angle"]["unit"] = "grad"
     del data["geometry"]["wheelbase_m"]
     path = _write_json(tmp_path / "variant.json", data)
-    msg = _error(path)
+    msg = profile_error(path)
     assert msg.startswith(f"{path}: ")
     assert "signals.steering_wheel_angle.unit: 'grad' is not one of ['deg', 'rad']" in msg
     assert "geometry.wheelbase_m: Field required" in msg
@@ -89,8 +84,8 @@ def test_json_schema_errors_name_file_and_field(tmp_path: Path) -> None:
 def test_json_dbc_check_and_missing_dbc(tmp_path: Path) -> None:
     data = _toml_data("cvis_sim_car")
     path = _write_json(tmp_path / "p.json", data)  # relative dbc_path now points into tmp_path
-    assert f"dbc_path: no such file {tmp_path.resolve() / 'cvis_sim_car.dbc'}" in _error(path)
+    assert f"dbc_path: no such file {tmp_path.resolve() / 'cvis_sim_car.dbc'}" in profile_error(path)
     data["dbc_path"] = str(builtin_profile_path("cvis_sim_car").parent / "cvis_sim_car.dbc")
     data["signals"]["yaw_rate"]["signals"] = ["YAW_RATE_X"]
-    assert "signals.yaw_rate.signals: message YAW_RATE has no signal 'YAW_RATE_X'" in _error(
+    assert "signals.yaw_rate.signals: message YAW_RATE has no signal 'YAW_RATE_X'" in profile_error(
         _write_json(path, data))
