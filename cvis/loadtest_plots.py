@@ -162,7 +162,7 @@ def _no_data(ax: Any) -> None:
 
 
 def plot_latency_distribution(ax: Any, obu_ms: Sequence[float], collector_ms: Sequence[float]) -> None:
-    """The share of deliveries later than each latency (log-log: the tail is what the goal is about), with the
+    """The share of deliveries at least as late as each latency (log-log: the tail is what the goal is about), with the
     goal's 10 ms and the 1 % a p99 allows."""
     drawn = False
     for values, label, colour in ((obu_ms, "actuation -> OBU (per delivery)", "C3"),
