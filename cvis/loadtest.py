@@ -39,7 +39,14 @@ from typing import Any, Literal
 
 import psutil
 
-from cvis.loadtest_report import ProcessStats, build_report, late_after_ms, late_share_pct, real_time_verdict
+from cvis.loadtest_report import (
+    ProcessStats,
+    build_report,
+    judge_start,
+    late_after_ms,
+    late_share_pct,
+    verdict_text,
+)
 from cvis.loadtest_worker import ObuSpec, WorkerProcess, WorkerSpec
 from cvis.scoring import PositionError, RunScore, latency_stats
 from cvis.system import DaemonProcess, ExitInfo, System, SystemConfig, SystemRunError, load_actuations
@@ -176,56 +183,6 @@ def start_lead_s(processes: int, obus: int) -> float:
     """How long after the router is up the common epoch lies: 3 s plus :data:`START_S_PER_PROCESS` for every
     process that must start (RSUs and workers) plus :data:`START_S_PER_OBU` per OBU."""
     return 3.0 + START_S_PER_PROCESS * processes + START_S_PER_OBU * obus
-
-
-def verdict_text(holds: bool, why: list[str], late_start_s: float = 0.0) -> str:
-    """The verdict in words: ``holds real time`` or ``NOT real time: <why>``, after ``late start 1.7 s: ...`` when
-    the start was late (the frames and reports before it caught up are then not judged)."""
-    text = "holds real time" if holds else "NOT real time: " + "; ".join(why)
-    if late_start_s > 0.0:
-        text = f"late start {late_start_s:.1f} s: judged from when it caught up: {text}"
-    return text
-
-
-def judge_start(realtime: dict[str, Any], late_start_s: float, loops: Mapping[str, Mapping[str, Any]],
-                worker_vehicles: Mapping[str, tuple[str, ...]], ready_ns: int,
-                reports: list[tuple[int, int, str, int]], answered: set[str] | None = None) -> None:
-    """Put the start into the report's ``realtime`` section (in place) and judge it anew: ``late_start_s`` (0: in
-    time), and after a late start the CAN frames each worker got before it caught up (``start_frames_sent`` /
-    ``start_frames_late`` of its loop statistics, noted at ``caught_up_ns``) and the reports (``(received_ns,
-    t_ns, vehicle, seq)``) computed before their worker caught up (before ``ready_ns``, when the last process was
-    ready, for a worker that never did) are left out of the late frames and of the report lag p99 (not out of
-    ``can_late_max_ms``, the feeds' maximum over the whole run: the table says so); ``verdict`` is the verdict in
-    words (:func:`verdict_text`). ``answered``: the vehicles whose OBU answered the final status query, whose
-    frames alone the report's totals count (so only theirs are left out; None: every vehicle's)."""
-    realtime["late_start_s"] = round(late_start_s, 3)
-    if late_start_s > 0.0:
-        sent = late = 0
-        for lp in loops.values():
-            by_vehicle = lp.get("start_frames_by_vehicle")
-            if answered is not None and isinstance(by_vehicle, Mapping):
-                counted = [v for vid, v in by_vehicle.items() if vid in answered]
-                sent += sum(int(v[0]) for v in counted)
-                late += sum(int(v[1]) for v in counted)
-            else:
-                sent += int(lp.get("start_frames_sent", 0))
-                late += int(lp.get("start_frames_late", 0))
-        judged_from = {vid: int(loops.get(w, {}).get("caught_up_ns", ready_ns))
-                       for w, vids in worker_vehicles.items() for vid in vids}
-        lags = [rx - t for rx, t, vid, _ in reports if t >= judged_from.get(vid, ready_ns)]
-        frames = max(int(realtime.get("can_frames_sent") or 0) - sent, 0)
-        late_frames = max(int(realtime.get("can_frames_late") or 0) - late, 0)
-        p99 = latency_stats(lags).p99_ms
-        realtime.update({
-            "start_frames_left_out": sent, "start_late_frames_left_out": late,
-            "start_reports_left_out": len(reports) - len(lags),
-            "can_frames_sent": frames, "can_frames_late": late_frames,
-            "can_late_pct": 100.0 * late_frames / frames if frames else None,
-            "report_lag_p99_ms": p99 if math.isfinite(p99) else None})
-        holds, why = real_time_verdict(realtime, realtime["criteria"])
-        realtime["holds_real_time"], realtime["not_real_time_because"] = holds, why
-    realtime["verdict"] = verdict_text(bool(realtime["holds_real_time"]), list(realtime["not_real_time_because"]),
-                                       late_start_s)
 
 
 def default_obus_per_worker(vehicles: int, cores: int | None = None) -> int:

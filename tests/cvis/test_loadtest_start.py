@@ -50,6 +50,8 @@ def test_a_late_start_is_judged_from_when_it_caught_up() -> None:
     assert rt["can_frames_sent"] == 22500 and rt["can_frames_late"] == 10
     assert rt["start_frames_left_out"] == 2500 and rt["start_reports_left_out"] == 11
     assert rt["report_lag_p99_ms"] == pytest.approx(20.0)
+    # the backlog's reports (computed a second before they came) no longer make simulated time outrun the clock
+    assert rt["real_time_factor"] == pytest.approx(1.0) and rt["sim_s"] == pytest.approx(9.8)
     assert rt["holds_real_time"] is True and rt["not_real_time_because"] == []
     assert rt["verdict"].startswith("late start 1.7 s: ") and rt["verdict"].endswith("holds real time")
 
@@ -96,6 +98,7 @@ def test_a_forced_late_start_is_reported_and_not_held_against_the_obus(tmp_path:
     assert rt["verdict"].startswith(f"late start {rt['late_start_s']:.1f} s: "), rt
     # what is judged is what came after the start caught up: the backlog is not counted late
     assert rt["can_late_pct"] is not None and rt["can_late_pct"] < 5.0, rt
+    assert 0.9 < rt["real_time_factor"] < 1.1, rt  # the backlog's old reports do not make it look faster than time
     assert "│ late start (last" in proc.stdout and f"{rt['late_start_s']:.1f} s: " in proc.stdout, proc.stdout
     assert "│ verdict" in proc.stdout
     assert "included" in proc.stdout  # the max late frame is the whole run's, the start's backlog in it: said so
